@@ -1,0 +1,386 @@
+"""Typed, frozen configuration with the paper's defaults, loaded from TOML.
+
+Every section is a frozen dataclass; every field carries its unit, its bounds and a short
+description in its metadata. :func:`load_config` merges a TOML file over the defaults and
+rejects an unknown section or key, a wrong type or an out-of-range value with one
+:class:`ConfigError` naming the file, the key and the problem.
+
+Units are SI throughout (metres, seconds, radians); the paper's millimetres are converted
+here once, in the defaults.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import tomllib
+import types
+import typing
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """A configuration problem a user can fix: names the source, the key and the problem."""
+
+    def __init__(self, source: str, key: str | None, problem: str) -> None:
+        self.source = source
+        self.key = key
+        self.problem = problem
+        where = f"{source}: {key}: " if key else f"{source}: "
+        super().__init__(where + problem)
+
+
+def _field(
+    default: Any,
+    doc: str,
+    *,
+    unit: str = "",
+    ge: float | None = None,
+    gt: float | None = None,
+    le: float | None = None,
+    lt: float | None = None,
+    choices: tuple[str, ...] | None = None,
+) -> Any:
+    """A dataclass field with documentation, unit and bounds (checked on every element)."""
+    meta = {"doc": doc, "unit": unit, "ge": ge, "gt": gt, "le": le, "lt": lt, "choices": choices}
+    return field(default=default, metadata=meta)
+
+
+# --------------------------------------------------------------------------------------
+# Sections
+# --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SeparationParams:
+    """Parameters of the obstacle-separation policies (paper secs. 2.2 to 2.4)."""
+
+    t_h: int = _field(4, "free-group size at or above which a single push is used", ge=1, le=8)
+    r: float = _field(0.050, "norm of the bottom-push direction D", unit="m", gt=0, le=0.2)
+    a_h: float = _field(0.020, "amplitude of the horizontal zig-zag", unit="m", ge=0, le=0.1)
+    n_hp: int = _field(5, "number of horizontal zig-zag vertices", ge=1, le=50)
+    a_u: float = _field(0.005, "amplitude of the upward zig-zag", unit="m", ge=0, le=0.05)
+    n_up: int = _field(5, "intermediate heights of the upward zig-zag per layer", ge=1, le=50)
+    l: float = _field(0.050, "drag distance (norm of D_drag)", unit="m", gt=0, le=0.2)  # noqa: E741
+    dz: float = _field(
+        0.010, "rise during the drag step and again during the push-back", unit="m", ge=0, le=0.1
+    )
+    push_depth: float = _field(
+        0.5,
+        "how far below the target's bottom the fingertips push in layer 4, "
+        "as a fraction of the target height",
+        ge=0,
+        le=2.0,
+    )
+    approach_clearance: float = _field(
+        0.020, "entry height below the bottom of layer 4", unit="m", ge=0, le=0.3
+    )
+
+
+@dataclass(frozen=True)
+class RoiConfig:
+    """Region-of-interest occupancy thresholds (paper sec. 2.1, DESIGN.md sec. 4)."""
+
+    thresholds: tuple[int, int, int, int] = _field(
+        (200, 100, 100, 300), "points needed to occupy a block, layers 1 to 4", ge=1
+    )
+    reference_resolution: tuple[int, int] = _field(
+        (1280, 720), "frame size the thresholds are given for", unit="px", ge=1
+    )
+    scale_with_resolution: bool = _field(
+        False,
+        "scale thresholds by (frame pixels / reference pixels); off = the paper's counts",
+    )
+
+
+@dataclass(frozen=True)
+class ArmConfig:
+    """SCARA-like arm: two rotary joints in the horizontal plane, one vertical linear axis."""
+
+    l1: float = _field(0.30, "length of link 1 (joint 1 to joint 2)", unit="m", gt=0, le=2.0)
+    l2: float = _field(0.25, "length of link 2 (joint 2 to the tool axis)", unit="m", gt=0, le=2.0)
+    joint_min: tuple[float, float, float] = _field(
+        (-2.70, -2.60, 0.0), "lower joint limits (q1, q2, q3)", unit="rad, rad, m"
+    )
+    joint_max: tuple[float, float, float] = _field(
+        (2.70, 2.60, 0.45), "upper joint limits (q1, q2, q3)", unit="rad, rad, m"
+    )
+    elbow: str = _field("right", "preferred elbow side", choices=("left", "right"))
+    singularity_margin: float = _field(
+        0.02, "smallest |sin(q2)| allowed (keeps clear of the straight-arm singularity)",
+        ge=0, lt=1,
+    )
+    home: tuple[float, float, float] = _field(
+        (0.0, 1.2, 0.05), "home / park joint position", unit="rad, rad, m"
+    )
+
+    def _cross_check(self) -> Iterator[tuple[str, str]]:
+        for i in range(3):
+            if not self.joint_min[i] < self.joint_max[i]:
+                yield "joint_min", f"element {i} must be below joint_max[{i}]"
+            if not self.joint_min[i] <= self.home[i] <= self.joint_max[i]:
+                yield "home", f"element {i} is outside the joint limits"
+
+
+@dataclass(frozen=True)
+class MotionConfig:
+    """Jerk-limited motion: joint and Cartesian limits, control rate, corner blending."""
+
+    control_rate_hz: float = _field(250.0, "setpoint streaming rate", unit="Hz", gt=0, le=10000)
+    max_joint_velocity: tuple[float, float, float] = _field(
+        (2.0, 2.5, 0.30), "joint velocity limits", unit="rad/s, rad/s, m/s", gt=0
+    )
+    max_joint_acceleration: tuple[float, float, float] = _field(
+        (8.0, 10.0, 2.0), "joint acceleration limits", unit="rad/s^2, rad/s^2, m/s^2", gt=0
+    )
+    max_joint_jerk: tuple[float, float, float] = _field(
+        (60.0, 80.0, 20.0), "joint jerk limits", unit="rad/s^3, rad/s^3, m/s^3", gt=0
+    )
+    max_cartesian_velocity: float = _field(0.25, "tool speed limit", unit="m/s", gt=0)
+    max_cartesian_acceleration: float = _field(1.0, "tool acceleration limit", unit="m/s^2", gt=0)
+    max_cartesian_jerk: float = _field(10.0, "tool jerk limit", unit="m/s^3", gt=0)
+    blend_tolerance: float = _field(
+        0.0, "corner blending radius; 0 stops at every corner", unit="m", ge=0, le=0.05
+    )
+
+
+@dataclass(frozen=True)
+class GripperConfig:
+    """Gripper timing and the sensor checks that abort an attempt."""
+
+    open_time_s: float = _field(0.4, "time to open the fingers fully", unit="s", gt=0, le=10)
+    close_time_s: float = _field(0.4, "time to close the fingers fully", unit="s", gt=0, le=10)
+    cut_time_s: float = _field(0.3, "time for a cut", unit="s", gt=0, le=10)
+    max_berry_offset: float = _field(
+        0.012, "largest lateral berry offset inside the gripper before aborting", unit="m", gt=0
+    )
+    closed_tolerance: float = _field(
+        0.05, "finger opening fraction still counted as fully closed", ge=0, le=1
+    )
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """RGB-D camera (defaults: an Intel RealSense D435 colour stream at 1280x720)."""
+
+    width: int = _field(1280, "image width", unit="px", ge=1)
+    height: int = _field(720, "image height", unit="px", ge=1)
+    fx: float = _field(915.0, "focal length x", unit="px", gt=0)
+    fy: float = _field(915.0, "focal length y", unit="px", gt=0)
+    cx: float = _field(640.0, "principal point x", unit="px")
+    cy: float = _field(360.0, "principal point y", unit="px")
+    min_depth: float = _field(0.10, "nearest valid depth", unit="m", gt=0)
+    max_depth: float = _field(2.0, "farthest valid depth", unit="m", gt=0)
+
+    def _cross_check(self) -> Iterator[tuple[str, str]]:
+        if not self.min_depth < self.max_depth:
+            yield "min_depth", "must be below max_depth"
+
+
+@dataclass(frozen=True)
+class BackendConfig:
+    """Which hardware backend the composition root builds (entry point group
+    ``harvester.backends``)."""
+
+    name: str = _field("sim", "backend name, e.g. 'sim' or 'serial'")
+    port: str = _field("", "serial device path or pyserial URL (serial backend)")
+
+
+@dataclass(frozen=True)
+class LoggingConfig:
+    """Structured logs: JSON for the daemon, readable in a terminal."""
+
+    level: str = _field("info", "log level", choices=("debug", "info", "warning", "error"))
+    format: str = _field(
+        "auto", "'json', 'console', or 'auto' (console on a terminal)",
+        choices=("auto", "json", "console"),
+    )
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole effective configuration."""
+
+    separation: SeparationParams = field(default_factory=SeparationParams)
+    roi: RoiConfig = field(default_factory=RoiConfig)
+    arm: ArmConfig = field(default_factory=ArmConfig)
+    motion: MotionConfig = field(default_factory=MotionConfig)
+    gripper: GripperConfig = field(default_factory=GripperConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    backend: BackendConfig = field(default_factory=BackendConfig)
+    logging: LoggingConfig = field(default_factory=LoggingConfig)
+
+
+# --------------------------------------------------------------------------------------
+# Loading and validation
+# --------------------------------------------------------------------------------------
+
+
+def _describe(value: Any) -> str:
+    return f"{type(value).__name__} {value!r}"
+
+
+def _convert_scalar(kind: type, value: Any) -> Any:
+    """Convert a TOML value to ``kind`` or raise ``TypeError`` with the expectation."""
+    if kind is bool:
+        if isinstance(value, bool):
+            return value
+        raise TypeError(f"expected a boolean, got {_describe(value)}")
+    if kind is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise TypeError(f"expected an integer, got {_describe(value)}")
+    if kind is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            if not math.isfinite(value):
+                raise TypeError(f"expected a finite number, got {value!r}")
+            return float(value)
+        raise TypeError(f"expected a number, got {_describe(value)}")
+    if kind is str:
+        if isinstance(value, str):
+            return value
+        raise TypeError(f"expected a string, got {_describe(value)}")
+    raise TypeError(f"unsupported field type {kind!r}")  # pragma: no cover - programming error
+
+
+def _convert(annotation: Any, value: Any) -> Any:
+    origin = typing.get_origin(annotation)
+    if origin is tuple:
+        args = typing.get_args(annotation)
+        if not isinstance(value, (list, tuple)):
+            raise TypeError(f"expected an array, got {_describe(value)}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            kinds = [args[0]] * len(value)
+        else:
+            kinds = list(args)
+            if len(value) != len(kinds):
+                raise TypeError(f"expected an array of {len(kinds)} values, got {len(value)}")
+        out = []
+        for i, (k, v) in enumerate(zip(kinds, value, strict=True)):
+            try:
+                out.append(_convert_scalar(k, v))
+            except TypeError as exc:
+                raise TypeError(f"element {i}: {exc}") from None
+        return tuple(out)
+    if isinstance(annotation, types.UnionType):  # pragma: no cover - not used yet
+        raise TypeError("union fields are not supported")
+    return _convert_scalar(annotation, value)
+
+
+def _check_bounds(meta: Mapping[str, Any], value: Any) -> str | None:
+    values = value if isinstance(value, tuple) else (value,)
+    for i, v in enumerate(values):
+        prefix = f"element {i} " if isinstance(value, tuple) else ""
+        if meta.get("choices") is not None and v not in meta["choices"]:
+            return f"{prefix}must be one of {', '.join(meta['choices'])} (got {v!r})"
+        if isinstance(v, str) or isinstance(v, bool):
+            continue
+        for name, op, text in (
+            ("ge", lambda a, b: a >= b, ">="),
+            ("gt", lambda a, b: a > b, ">"),
+            ("le", lambda a, b: a <= b, "<="),
+            ("lt", lambda a, b: a < b, "<"),
+        ):
+            bound = meta.get(name)
+            if bound is not None and not op(v, bound):
+                return f"{prefix}must be {text} {bound} (got {v!r})"
+    return None
+
+
+def _unknown(kind: str, key: str, known: list[str]) -> str:
+    close = difflib.get_close_matches(key, known, n=1)
+    hint = f"; did you mean '{close[0]}'?" if close else f" (known: {', '.join(sorted(known))})"
+    return f"unknown {kind}{hint}"
+
+
+def _build_section(cls: type, data: Mapping[str, Any], section: str, source: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    values: dict[str, Any] = {}
+    for key, raw in data.items():
+        dotted = f"{section}.{key}"
+        if key not in fields:
+            raise ConfigError(source, dotted, _unknown("key", key, list(fields)))
+        try:
+            value = _convert(hints[key], raw)
+        except TypeError as exc:
+            raise ConfigError(source, dotted, str(exc)) from None
+        problem = _check_bounds(fields[key].metadata, value)
+        if problem:
+            raise ConfigError(source, dotted, problem)
+        values[key] = value
+    obj = cls(**values)
+    cross = getattr(obj, "_cross_check", None)
+    if cross is not None:
+        for key, problem in cross():
+            raise ConfigError(source, f"{section}.{key}", problem)
+    return obj
+
+
+def config_from_mapping(data: Mapping[str, Any], source: str = "<config>") -> Config:
+    """Merge a parsed TOML mapping over the defaults, validating every key."""
+    sections = {f.name: f for f in dataclasses.fields(Config)}
+    hints = typing.get_type_hints(Config)
+    built: dict[str, Any] = {}
+    for name, content in data.items():
+        if name not in sections:
+            raise ConfigError(source, name, _unknown("section", name, list(sections)))
+        if not isinstance(content, Mapping):
+            raise ConfigError(source, name, f"expected a table [{name}], got {_describe(content)}")
+        built[name] = _build_section(hints[name], content, name, source)
+    return Config(**built)
+
+
+def load_config(path: str | Path | None = None) -> Config:
+    """The defaults, or the defaults with the TOML file at ``path`` merged over them."""
+    if path is None:
+        return Config()
+    source = str(path)
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(source, None, f"cannot read the file: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(source, None, "not a UTF-8 text file") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(source, None, f"invalid TOML: {exc}") from None
+    return config_from_mapping(data, source)
+
+
+# --------------------------------------------------------------------------------------
+# Output
+# --------------------------------------------------------------------------------------
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {value!r} as TOML")  # pragma: no cover
+
+
+def config_to_toml(config: Config) -> str:
+    """The configuration as TOML, one commented key per line; loads back to ``config``."""
+    lines: list[str] = []
+    for section in dataclasses.fields(config):
+        obj = getattr(config, section.name)
+        lines.append(f"[{section.name}]")
+        for f in dataclasses.fields(obj):
+            meta = f.metadata
+            comment = meta.get("doc", "")
+            if meta.get("unit"):
+                comment += f" [{meta['unit']}]"
+            lines.append(f"{f.name} = {_toml_value(getattr(obj, f.name))}  # {comment}")
+        lines.append("")
+    return "\n".join(lines)

@@ -1,0 +1,183 @@
+"""Device interfaces: the only way the controller talks to hardware (DESIGN.md sec. 7).
+
+Real drivers (``drivers/``) and simulated ones (``sim_drivers/``) implement these
+Protocols; the controller cannot tell them apart except through behaviour. Everything is in
+SI units: joint positions in radians (joints 1 and 2) and metres (joint 3), times in seconds
+on the driver's monotonic clock, depth in metres.
+
+No implementation lives here.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+# --------------------------------------------------------------------------------------
+# Errors
+# --------------------------------------------------------------------------------------
+
+
+class HardwareError(RuntimeError):
+    """A device could not do what was asked (timeout, link lost, refused command)."""
+
+
+class DeviceFault(HardwareError):
+    """A device reported a fault; the controller must go to its ``fault`` state."""
+
+
+class EmergencyStop(HardwareError):
+    """The emergency stop is engaged; nothing moves until it is released and reset."""
+
+
+# --------------------------------------------------------------------------------------
+# Arm
+# --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class JointState:
+    """A snapshot of the arm.
+
+    ``position`` and ``velocity`` are ``(3,)`` arrays: ``(q1 [rad], q2 [rad], q3 [m])`` and
+    their rates. ``timestamp`` is seconds on the driver's monotonic clock. ``fault`` is
+    ``None`` or a short machine-readable reason; ``estop`` is true while the emergency stop
+    is engaged.
+    """
+
+    position: np.ndarray
+    velocity: np.ndarray
+    timestamp: float
+    enabled: bool = False
+    homed: bool = False
+    fault: str | None = None
+    estop: bool = False
+
+
+@runtime_checkable
+class Arm(Protocol):
+    """The SCARA-like arm's motor controller."""
+
+    def enable(self) -> None:
+        """Power the drives and hold the current position."""
+
+    def disable(self) -> None:
+        """Remove drive power (only call at rest)."""
+
+    def home(self) -> None:
+        """Find the joint references and move to the home position; blocks until done."""
+
+    def read_state(self) -> JointState:
+        """The latest joint state (non-blocking)."""
+
+    def send_setpoint(
+        self, position: np.ndarray, velocity: np.ndarray, acceleration: np.ndarray
+    ) -> None:
+        """Stream one joint setpoint (``(3,)`` each, SI). Called at the control rate."""
+
+    def stop(self) -> None:
+        """Decelerate to rest within the limits (never an instantaneous halt)."""
+
+
+# --------------------------------------------------------------------------------------
+# Gripper
+# --------------------------------------------------------------------------------------
+
+
+class CutterState(enum.Enum):
+    """State of the peduncle cutter."""
+
+    IDLE = "idle"
+    CUTTING = "cutting"
+    DONE = "done"
+    JAMMED = "jammed"
+
+
+@dataclass(frozen=True)
+class GripperReading:
+    """The gripper's sensors.
+
+    ``ir`` are the raw internal infrared readings, normalised to ``[0, 1]`` (1 = beam fully
+    blocked). ``berry_present`` says whether a berry is inside the cup, ``berry_offset`` its
+    lateral ``(x, y)`` offset from the gripper axis in metres (arm-frame axes; zeros when no
+    berry). ``finger_opening`` is the opening fraction, 1 = fully open, 0 = fully closed.
+    """
+
+    ir: np.ndarray
+    berry_present: bool
+    berry_offset: np.ndarray
+    finger_opening: float
+    cutter: CutterState
+    timestamp: float
+    fault: str | None = None
+
+
+@runtime_checkable
+class Gripper(Protocol):
+    """The picking gripper: fingers that form a cup, internal IR sensors, a cutter."""
+
+    def open(self) -> None:
+        """Start opening the fingers (non-blocking; watch ``read``)."""
+
+    def close(self) -> None:
+        """Start closing the fingers (non-blocking; watch ``read``)."""
+
+    def cut(self) -> None:
+        """Start a cut of whatever peduncle is in the cutter slot (non-blocking)."""
+
+    def read(self) -> GripperReading:
+        """The latest sensor reading (non-blocking)."""
+
+
+# --------------------------------------------------------------------------------------
+# Camera
+# --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CameraIntrinsics:
+    """Pinhole intrinsics of the depth-aligned colour image, in pixels."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    def matrix(self) -> np.ndarray:
+        """The 3x3 camera matrix ``K``."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class RGBDFrame:
+    """An aligned RGB-D frame.
+
+    ``rgb`` is ``(H, W, 3)`` ``uint8``; ``depth`` is ``(H, W)`` ``float32`` metres along the
+    optical axis, 0 (or non-finite) where there is no measurement. ``timestamp`` is seconds
+    on the driver's monotonic clock. ``extra`` carries backend-specific data (the simulator
+    puts its ground-truth instance ids there); the controller must not depend on it.
+    """
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    intrinsics: CameraIntrinsics
+    timestamp: float
+    frame_id: int = 0
+    extra: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+@runtime_checkable
+class Camera(Protocol):
+    """An RGB-D camera."""
+
+    @property
+    def intrinsics(self) -> CameraIntrinsics:
+        """Intrinsics of the frames this camera captures."""
+
+    def capture(self) -> RGBDFrame:
+        """Capture one aligned frame (blocks until it arrives, raises ``HardwareError``)."""
