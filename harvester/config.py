@@ -99,7 +99,16 @@ class RoiConfig:
 
 @dataclass(frozen=True)
 class ArmConfig:
-    """SCARA-like arm: two rotary joints in the horizontal plane, one vertical linear axis."""
+    """SCARA-like arm: two rotary joints in the horizontal plane, one vertical linear axis.
+
+    Joint vector ``q = (q1 [rad], q2 [rad], q3 [m])``. Joint 1 turns link 1 about the vertical
+    axis through the arm-frame origin (``q1 = 0`` points along ``+x``, positive
+    counter-clockwise seen from above); joint 2 turns link 2 relative to link 1; joint 3 is
+    the vertical stroke. The tool point is at height ``z = q3 + tool_z_offset`` (the default
+    offset is 0, so ``z = q3``). Elbow ``"right"`` means ``q2 > 0``: seen from above, the
+    elbow lies to the right of the line from joint 1 to the tool (a right arm); ``"left"``
+    means ``q2 < 0``.
+    """
 
     l1: float = _field(0.30, "length of link 1 (joint 1 to joint 2)", unit="m", gt=0, le=2.0)
     l2: float = _field(0.25, "length of link 2 (joint 2 to the tool axis)", unit="m", gt=0, le=2.0)
@@ -107,12 +116,19 @@ class ArmConfig:
         (-2.70, -2.60, 0.0), "lower joint limits (q1, q2, q3)", unit="rad, rad, m"
     )
     joint_max: tuple[float, float, float] = _field(
-        (2.70, 2.60, 0.45), "upper joint limits (q1, q2, q3)", unit="rad, rad, m"
+        (2.70, 2.60, 0.45),
+        "upper joint limits (q1, q2, q3); q3 spans the vertical stroke",
+        unit="rad, rad, m",
+    )
+    tool_z_offset: float = _field(
+        0.0, "tool point height minus q3 (z = q3 + tool_z_offset)", unit="m", ge=-2.0, le=2.0
     )
     elbow: str = _field("right", "preferred elbow side", choices=("left", "right"))
     singularity_margin: float = _field(
-        0.02, "smallest |sin(q2)| allowed (keeps clear of the straight-arm singularity)",
-        ge=0, lt=1,
+        0.02,
+        "smallest |sin(q2)| allowed (keeps clear of the straight-arm singularity)",
+        ge=0,
+        lt=1,
     )
     home: tuple[float, float, float] = _field(
         (0.0, 1.2, 0.05), "home / park joint position", unit="rad, rad, m"
@@ -124,11 +140,22 @@ class ArmConfig:
                 yield "joint_min", f"element {i} must be below joint_max[{i}]"
             if not self.joint_min[i] <= self.home[i] <= self.joint_max[i]:
                 yield "home", f"element {i} is outside the joint limits"
+        if self.joint_max[0] - self.joint_min[0] > 2 * math.pi:
+            yield "joint_max", "the range of joint 1 must not exceed 2*pi (one turn)"
+        if self.joint_min[1] < -math.pi or self.joint_max[1] > math.pi:
+            yield "joint_min", "joint 2 limits must lie within [-pi, pi]"
 
 
 @dataclass(frozen=True)
 class MotionConfig:
-    """Jerk-limited motion: joint and Cartesian limits, control rate, corner blending."""
+    """Jerk-limited motion: joint and Cartesian limits, control rate, corner blending.
+
+    The Cartesian limits bound the tool point's speed, the norm of its acceleration and the
+    norm of its jerk. ``blend_tolerance`` 0 stops at every corner between non-collinear path
+    segments (every waypoint is passed exactly); a positive value lets consecutive segments
+    overlap in time so the tool rounds the corner, passing within that distance of the
+    waypoint (see ``harvester.motion.trajectory``).
+    """
 
     control_rate_hz: float = _field(250.0, "setpoint streaming rate", unit="Hz", gt=0, le=10000)
     max_joint_velocity: tuple[float, float, float] = _field(
@@ -140,11 +167,33 @@ class MotionConfig:
     max_joint_jerk: tuple[float, float, float] = _field(
         (60.0, 80.0, 20.0), "joint jerk limits", unit="rad/s^3, rad/s^3, m/s^3", gt=0
     )
-    max_cartesian_velocity: float = _field(0.25, "tool speed limit", unit="m/s", gt=0)
-    max_cartesian_acceleration: float = _field(1.0, "tool acceleration limit", unit="m/s^2", gt=0)
-    max_cartesian_jerk: float = _field(10.0, "tool jerk limit", unit="m/s^3", gt=0)
+    max_cartesian_velocity: float = _field(0.50, "tool speed limit", unit="m/s", gt=0)
+    max_cartesian_acceleration: float = _field(
+        3.0, "tool acceleration limit (norm)", unit="m/s^2", gt=0
+    )
+    max_cartesian_jerk: float = _field(30.0, "tool jerk limit (norm)", unit="m/s^3", gt=0)
     blend_tolerance: float = _field(
-        0.0, "corner blending radius; 0 stops at every corner", unit="m", ge=0, le=0.05
+        0.0,
+        "corner blending radius: how far the tool may pass from a corner waypoint; "
+        "0 stops at every corner",
+        unit="m",
+        ge=0,
+        le=0.05,
+    )
+    limit_margin: float = _field(
+        0.98,
+        "fraction of every velocity, acceleration and jerk limit the planner plans to "
+        "(headroom for what dense sampling cannot see)",
+        gt=0.5,
+        le=1.0,
+    )
+    start_tolerance: float = _field(
+        0.002,
+        "largest difference per joint between the measured position and the start of "
+        "a trajectory the executor accepts",
+        unit="rad or m",
+        gt=0,
+        le=0.1,
     )
 
 
@@ -196,7 +245,8 @@ class LoggingConfig:
 
     level: str = _field("info", "log level", choices=("debug", "info", "warning", "error"))
     format: str = _field(
-        "auto", "'json', 'console', or 'auto' (console on a terminal)",
+        "auto",
+        "'json', 'console', or 'auto' (console on a terminal)",
         choices=("auto", "json", "console"),
     )
 

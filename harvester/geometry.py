@@ -43,9 +43,7 @@ class Transform:
         return cls(np.eye(4))
 
     @classmethod
-    def from_rotation_translation(
-        cls, rotation: np.ndarray, translation: np.ndarray
-    ) -> Transform:
+    def from_rotation_translation(cls, rotation: np.ndarray, translation: np.ndarray) -> Transform:
         m = np.eye(4)
         m[:3, :3] = np.asarray(rotation, dtype=float)
         m[:3, 3] = np.asarray(translation, dtype=float).reshape(3)

@@ -1,0 +1,182 @@
+"""The ``harvester`` command line.
+
+Every error a user can act on (a bad configuration file, a malformed argument) is printed
+as one line on stderr with exit status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from harvester.config import Config, ConfigError, config_to_toml, load_config
+from harvester.perception.roi import block_index
+from harvester.planning.render import render_plan
+from harvester.planning.separation import plan_separation
+
+EXIT_USAGE = 2
+
+
+class UsageError(ValueError):
+    """A bad command-line value; printed as one line, exit status 2."""
+
+
+# --------------------------------------------------------------------------------------
+# harvester plan
+# --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PlanExample:
+    """A named occupancy, layers 1 to 4, for ``harvester plan --paper-examples``."""
+
+    title: str
+    layers: tuple[frozenset[str], frozenset[str], frozenset[str], frozenset[str]]
+
+
+def _layers(**by_layer: str) -> tuple[frozenset[str], ...]:
+    return tuple(frozenset(filter(None, by_layer.get(f"l{i}", "").split(","))) for i in range(1, 5))
+
+
+PAPER_EXAMPLES: tuple[PlanExample, ...] = (
+    PlanExample(
+        "Fig. 4(a): five free blocks in layer 4 -> single push towards the occupied group",
+        _layers(l4="L_R,C_R,R_R"),  # type: ignore[arg-type]
+    ),
+    PlanExample(
+        "Fig. 11(a): obstacles above the target -> drag to the front-right (+x, -y)",
+        _layers(l1="C_C,L_C,L_F,C_F"),  # type: ignore[arg-type]
+    ),
+    PlanExample(
+        "Fig. 11(b): only L_R and C_R free in layer 4 -> zig-zag from the left rear "
+        "to the right front",
+        _layers(l4="C_C,C_F,R_F,R_C,R_R,L_C,L_F"),  # type: ignore[arg-type]
+    ),
+)
+
+
+def _parse_vector(text: str, n: int, what: str) -> np.ndarray:
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise UsageError(f"{what}: expected {n} comma-separated numbers, got {text!r}") from None
+    if len(values) != n or not all(np.isfinite(values)):
+        raise UsageError(f"{what}: expected {n} finite comma-separated numbers, got {text!r}")
+    return np.array(values)
+
+
+def parse_layer_option(text: str) -> tuple[int, frozenset[str]]:
+    """``"4=L_C,C_C,R_F"`` -> ``(4, {"L_C", "C_C", "R_F"})``; ``"4="`` is an empty layer."""
+    layer, sep, blocks = text.partition("=")
+    if not sep or layer.strip() not in {"1", "2", "3", "4"}:
+        raise UsageError(f"--layer: expected N=BLOCKS with N in 1..4, got {text!r}")
+    names = frozenset(b.strip() for b in blocks.split(",") if b.strip())
+    for name in names:
+        try:
+            block_index(name)
+        except ValueError as exc:
+            raise UsageError(f"--layer {text}: {exc}") from None
+    return int(layer), names
+
+
+def _plan_command(args: argparse.Namespace, config: Config) -> int:
+    centre = _parse_vector(args.target, 3, "--target")
+    size = _parse_vector(args.size, 3, "--size")
+    if np.any(size <= 0):
+        raise UsageError(f"--size: every dimension must be positive, got {args.size!r}")
+    gripper = _parse_vector(args.gripper, 3, "--gripper") if args.gripper else None
+    lo, hi = centre - size / 2.0, centre + size / 2.0
+
+    if args.paper_examples:
+        examples = list(PAPER_EXAMPLES)
+    else:
+        layers: list[frozenset[str]] = [frozenset()] * 4
+        for text in args.layer or []:
+            n, names = parse_layer_option(text)
+            layers[n - 1] = names
+        examples = [PlanExample("plan", tuple(layers))]  # type: ignore[arg-type]
+
+    for k, example in enumerate(examples):
+        plan = plan_separation(list(example.layers), lo, hi, config.separation, gripper)
+        if k:
+            print()
+        print(render_plan(plan, list(example.layers), title=example.title))
+    return 0
+
+
+# --------------------------------------------------------------------------------------
+# harvester config
+# --------------------------------------------------------------------------------------
+
+
+def _config_show(args: argparse.Namespace, config: Config) -> int:
+    source = args.config or "built-in defaults"
+    print(f"# effective configuration ({source})")
+    print(config_to_toml(config), end="")
+    return 0
+
+
+# --------------------------------------------------------------------------------------
+# Entry point
+# --------------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="harvester", description="Strawberry-harvesting robot controller."
+    )
+    parser.add_argument("--config", metavar="FILE", help="TOML file merged over the defaults")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p_config = sub.add_parser("config", help="inspect the configuration")
+    config_sub = p_config.add_subparsers(dest="config_command", required=True, metavar="ACTION")
+    p_show = config_sub.add_parser("show", help="print the effective configuration as TOML")
+    p_show.add_argument("--config", metavar="FILE", default=argparse.SUPPRESS)
+    p_show.set_defaults(func=_config_show)
+
+    p_plan = sub.add_parser(
+        "plan",
+        help="explore the separation planner without a robot",
+        description="Plan the separation for a given block occupancy and print, per layer, "
+        "the block grid (rear at the top), the chosen kind and direction, and the path.",
+    )
+    p_plan.add_argument("--config", metavar="FILE", default=argparse.SUPPRESS)
+    p_plan.add_argument(
+        "--layer",
+        action="append",
+        metavar="N=BLOCKS",
+        help="occupied blocks of layer N (1 top .. 4 bottom), e.g. 4=L_C,C_C,R_F; repeatable",
+    )
+    p_plan.add_argument(
+        "--paper-examples", action="store_true", help="plan the paper's Fig. 4 and Fig. 11 cases"
+    )
+    p_plan.add_argument(
+        "--target", default="0.0,0.40,0.30", metavar="X,Y,Z", help="target centre, m (arm frame)"
+    )
+    p_plan.add_argument(
+        "--size", default="0.030,0.030,0.035", metavar="W,D,H", help="target box size, m"
+    )
+    p_plan.add_argument(
+        "--gripper", metavar="X,Y,Z", help="current gripper tool point, m (default: in front)"
+    )
+    p_plan.set_defaults(func=_plan_command)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        config = load_config(args.config)
+        return int(args.func(args, config))
+    except (ConfigError, UsageError) as exc:
+        print(f"harvester: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
