@@ -1,0 +1,72 @@
+"""Depth images to 3D points (pinhole model), vectorised.
+
+Camera frame: the optical frame of the colour camera, ``x`` to the right in the image,
+``y`` down, ``z`` along the optical axis (forwards), metres. A pixel ``(u, v)`` with depth
+``d`` is at ``((u - cx) d / fx, (v - cy) d / fy, d)``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from harvester.hardware import CameraIntrinsics
+
+
+class FrameError(ValueError):
+    """A frame that cannot be used (sizes that disagree, wrong types); names the problem."""
+
+
+def check_depth(depth: np.ndarray, intrinsics: CameraIntrinsics) -> np.ndarray:
+    """The depth image as an array, after checking it matches the intrinsics."""
+    d = np.asarray(depth)
+    expected = (intrinsics.height, intrinsics.width)
+    if d.shape != expected:
+        raise FrameError(f"depth image is {d.shape}, the intrinsics say {expected} (H, W)")
+    if not np.issubdtype(d.dtype, np.floating):
+        raise FrameError(f"depth must be floating-point metres, got {d.dtype}")
+    return d
+
+
+def deproject(
+    depth: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    mask: np.ndarray | None = None,
+    min_depth: float = 0.0,
+    max_depth: float = np.inf,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Points of the valid pixels (optionally only those in ``mask``), camera frame.
+
+    Returns ``(points, pixels)``: ``points`` is ``(M, 3)`` ``float32``; ``pixels`` the flat
+    indices ``v * W + u`` of those pixels (to look up colours or instance ids). Pixels with
+    zero, negative, non-finite or out-of-range depth are skipped.
+    """
+    d = check_depth(depth, intrinsics)
+    valid = np.isfinite(d) & (d > min_depth) & (d > 0) & (d <= max_depth)
+    if mask is not None:
+        m = np.asarray(mask, dtype=bool)
+        if m.shape != d.shape:
+            raise FrameError(f"mask is {m.shape}, the depth image is {d.shape}")
+        valid &= m
+    pixels = np.flatnonzero(valid)
+    v, u = np.divmod(pixels, intrinsics.width)
+    z = d.reshape(-1)[pixels].astype(np.float32)
+    points = np.empty((len(pixels), 3), dtype=np.float32)
+    points[:, 0] = (
+        (u.astype(np.float32) - np.float32(intrinsics.cx)) * z / np.float32(intrinsics.fx)
+    )
+    points[:, 1] = (
+        (v.astype(np.float32) - np.float32(intrinsics.cy)) * z / np.float32(intrinsics.fy)
+    )
+    points[:, 2] = z
+    return points, pixels
+
+
+def project(points: np.ndarray, intrinsics: CameraIntrinsics) -> np.ndarray:
+    """Pixel coordinates ``(N, 2)`` (``u, v``, floats) of camera-frame points in front of the
+    camera; the inverse of :func:`deproject`."""
+    p = np.asarray(points, dtype=float)
+    z = p[:, 2]
+    return np.stack(
+        [p[:, 0] * intrinsics.fx / z + intrinsics.cx, p[:, 1] * intrinsics.fy / z + intrinsics.cy],
+        axis=1,
+    )
