@@ -231,6 +231,42 @@ class CameraConfig:
 
 
 @dataclass(frozen=True)
+class PerceptionConfig:
+    """Background removal (PCL packed HSI, inclusive limits), ripe-berry detection and
+    target localisation (paper sec. 3.1)."""
+
+    background_hsi_min: tuple[int, int, int] = _field(
+        (-128, 40, 30), "kept colours: lowest (hue, saturation, intensity); drops silver and black"
+    )
+    background_hsi_max: tuple[int, int, int] = _field(
+        (127, 255, 255), "kept colours: highest (hue, saturation, intensity)"
+    )
+    ripe_hsi_min: tuple[int, int, int] = _field(
+        (-18, 110, 35), "ripe red: lowest (hue, saturation, intensity)"
+    )
+    ripe_hsi_max: tuple[int, int, int] = _field(
+        (10, 255, 255), "ripe red: highest (hue, saturation, intensity)"
+    )
+    min_area_px: int = _field(150, "smallest berry mask", unit="px", ge=1)
+    split_touching: bool = _field(True, "split touching berries at their distance ridge")
+    mask_erode_px: int = _field(
+        2, "mask erosion before localising (drops flying pixels at edges)", unit="px", ge=0, le=20
+    )
+    detector: str = _field("colour", "detector implementation", choices=("colour",))
+
+    def _cross_check(self) -> Iterator[tuple[str, str]]:
+        for name, lo, hi in (
+            ("background_hsi", self.background_hsi_min, self.background_hsi_max),
+            ("ripe_hsi", self.ripe_hsi_min, self.ripe_hsi_max),
+        ):
+            for k, (a, b) in enumerate(zip(lo, hi, strict=True)):
+                limits = (-128, 127) if k == 0 else (0, 255)
+                for v in (a, b):
+                    if not limits[0] <= v <= limits[1]:
+                        yield f"{name}_min", f"element {k} must lie in {list(limits)} (got {v})"
+
+
+@dataclass(frozen=True)
 class BackendConfig:
     """Which hardware backend the composition root builds (entry point group
     ``harvester.backends``)."""
@@ -261,6 +297,7 @@ class Config:
     motion: MotionConfig = field(default_factory=MotionConfig)
     gripper: GripperConfig = field(default_factory=GripperConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
+    perception: PerceptionConfig = field(default_factory=PerceptionConfig)
     backend: BackendConfig = field(default_factory=BackendConfig)
     logging: LoggingConfig = field(default_factory=LoggingConfig)
 

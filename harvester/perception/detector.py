@@ -1,0 +1,173 @@
+"""Ripe-berry detection behind a small Protocol.
+
+A :class:`Detector` turns an RGB-D frame into :class:`Detection` s, each a pixel mask with a
+score. :class:`ColourDetector` is the first implementation: HSI thresholds for ripe red,
+morphological clean-up, connected components, a split of touching berries at the ridge
+between their distance-transform peaks, and a minimum size. A learned detector plugs in
+through the same Protocol.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import cv2
+import numpy as np
+
+from harvester.hardware import RGBDFrame
+from harvester.perception.hsi import HSILimits, hsi_mask
+
+
+@dataclass(frozen=True, eq=False)
+class Detection:
+    """One detected berry: its mask cropped to ``bbox = (u0, v0, u1, v1)`` (half-open pixel
+    ranges) and a score in ``[0, 1]``."""
+
+    bbox: tuple[int, int, int, int]
+    mask: np.ndarray
+    score: float
+
+    @property
+    def area(self) -> int:
+        return int(np.count_nonzero(self.mask))
+
+    def full_mask(self, height: int, width: int) -> np.ndarray:
+        """The mask as a whole ``(height, width)`` image."""
+        out = np.zeros((height, width), dtype=bool)
+        u0, v0, u1, v1 = self.bbox
+        out[v0:v1, u0:u1] = self.mask
+        return out
+
+    def pixels(self, width: int) -> np.ndarray:
+        """Flat pixel indices ``v * width + u`` of the mask."""
+        return mask_pixels(self.mask, self.bbox, width)
+
+
+def mask_pixels(mask: np.ndarray, bbox: tuple[int, int, int, int], width: int) -> np.ndarray:
+    """Flat pixel indices ``v * width + u`` of a mask cropped to ``bbox``."""
+    vs, us = np.nonzero(mask)
+    return (vs + bbox[1]) * width + (us + bbox[0])
+
+
+@runtime_checkable
+class Detector(Protocol):
+    """Finds ripe berries in a frame."""
+
+    def detect(self, frame: RGBDFrame) -> list[Detection]:
+        """Detections, best first."""
+
+
+@dataclass(frozen=True)
+class ColourDetectorParams:
+    """Thresholds of the colour detector (ripe strawberry red in PCL packed HSI)."""
+
+    ripe: HSILimits = field(
+        default_factory=lambda: HSILimits(h_min=-18, h_max=10, s_min=110, i_min=35)
+    )
+    min_area_px: int = 150
+    open_px: int = 3
+    close_px: int = 5
+    split_touching: bool = True
+    #: A second distance-transform peak must be at least this fraction of the highest one.
+    peak_ratio: float = 0.55
+    #: Peaks closer than this fraction of the larger radius belong to one berry.
+    peak_separation: float = 1.0
+
+
+def _disk(size: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
+
+
+def _peaks(dist: np.ndarray, params: ColourDetectorParams) -> list[tuple[float, float, float]]:
+    """Distance-transform peaks ``(row, col, radius)`` of one blob, largest first, merged
+    when closer than ``peak_separation`` times the larger radius."""
+    top = float(dist.max())
+    if top <= 0:
+        return []
+    local_max = (dist >= cv2.dilate(dist, _disk(5))) & (dist >= params.peak_ratio * top)
+    n, labels, _, _ = cv2.connectedComponentsWithStats(local_max.astype(np.uint8), connectivity=8)
+    found = []
+    for k in range(1, n):
+        rows, cols = np.nonzero(labels == k)
+        r = float(dist[rows, cols].max())
+        found.append((float(rows.mean()), float(cols.mean()), r))
+    found.sort(key=lambda p: -p[2])
+    kept: list[tuple[float, float, float]] = []
+    for p in found:
+        if all(np.hypot(p[0] - q[0], p[1] - q[1]) >= params.peak_separation * q[2] for q in kept):
+            kept.append(p)
+    return kept
+
+
+class ColourDetector:
+    """Ripe berries by colour (see the module docstring)."""
+
+    def __init__(self, params: ColourDetectorParams | None = None) -> None:
+        self.params = params or ColourDetectorParams()
+
+    def candidate_mask(self, rgb: np.ndarray) -> np.ndarray:
+        """The cleaned-up boolean mask of ripe-coloured pixels."""
+        p = self.params
+        mask = hsi_mask(rgb, p.ripe).astype(np.uint8)
+        if p.open_px > 1:
+            mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _disk(p.open_px))
+        if p.close_px > 1:
+            mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, _disk(p.close_px))
+        return mask.astype(bool)
+
+    def detect(self, frame: RGBDFrame) -> list[Detection]:
+        rgb = np.asarray(frame.rgb)
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+            raise ValueError(f"RGB image must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
+        return self.detect_mask(self.candidate_mask(rgb))
+
+    def detect_mask(self, mask: np.ndarray) -> list[Detection]:
+        """Detections from a boolean candidate mask (components, split, size filter)."""
+        p = self.params
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(
+            mask.astype(np.uint8), connectivity=8
+        )
+        out: list[Detection] = []
+        for k in range(1, n):
+            x, y, w, h, area = (int(v) for v in stats[k])
+            if area < p.min_area_px:
+                continue
+            blob = labels[y : y + h, x : x + w] == k
+            for part in self._split(blob):
+                if np.count_nonzero(part) < p.min_area_px:
+                    continue
+                out.append(self._detection(part, x, y))
+        out.sort(key=lambda d: (-d.score, -d.area))
+        return out
+
+    def _split(self, blob: np.ndarray) -> list[np.ndarray]:
+        if not self.params.split_touching:
+            return [blob]
+        padded = np.pad(blob, 1).astype(np.uint8)
+        dist = cv2.distanceTransform(padded, cv2.DIST_L2, 5)[1:-1, 1:-1]
+        peaks = _peaks(dist, self.params)
+        if len(peaks) < 2:
+            return [blob]
+        rows, cols = np.nonzero(blob)
+        centres = np.array([(r, c) for r, c, _ in peaks])
+        radii = np.array([rad for _, _, rad in peaks])
+        # Each pixel goes to the peak it is relatively closest to (a power diagram).
+        d2 = (rows[:, None] - centres[:, 0]) ** 2 + (cols[:, None] - centres[:, 1]) ** 2
+        owner = np.argmin(d2 - radii**2, axis=1)
+        parts = []
+        for i in range(len(peaks)):
+            part = np.zeros_like(blob)
+            part[rows[owner == i], cols[owner == i]] = True
+            parts.append(part)
+        return parts
+
+    @staticmethod
+    def _detection(part: np.ndarray, x: int, y: int) -> Detection:
+        rows, cols = np.nonzero(part)
+        r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
+        mask = part[r0:r1, c0:c1]
+        # Score: how round the blob is (area over its bounding ellipse), in [0, 1].
+        ellipse = np.pi / 4 * (r1 - r0) * (c1 - c0)
+        score = float(min(1.0, np.count_nonzero(mask) / ellipse))
+        return Detection((int(x + c0), int(y + r0), int(x + c1), int(y + r1)), mask, score)
