@@ -1,0 +1,340 @@
+"""Attempt records in a local SQLite database (DESIGN.md sec. 6).
+
+Every attempt is written as it happens, one committed transaction per event, in WAL mode,
+so a crash or power loss loses at most the event being written. An attempt left
+``in_progress`` by a crash is marked ``interrupted`` by :meth:`AttemptStore.mark_interrupted`
+when the controller starts again.
+
+Failure reasons are named (:class:`FailureReason`); where one corresponds to a category of
+the paper's Table 2 it carries that category (``paper_category``), so field logs can be
+compared with the paper.
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+import sqlite3
+import time
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+SCHEMA_VERSION = 1
+
+#: The separation stages of the paper, and the whole process.
+STAGES = ("bottom", "central", "top", "whole")
+
+
+class FailureReason(enum.Enum):
+    """Why an attempt failed. ``value`` is the stored name."""
+
+    # Before manipulation (Table 2).
+    TARGET_MOVED = "target_moved"  # target position changed after picking other berries
+    LOCALISATION = "localisation"  # inaccurate localisation (front obstacles)
+    UNREACHABLE = "unreachable"
+    # Bottom layer.
+    TARGET_PUSHED = "target_pushed"  # the push moved the target with the obstacles
+    # Central layers.
+    BERRY_NOT_ENTERED = "berry_not_entered"
+    OBSTACLE_CAPTURED = "obstacle_captured"
+    GRIPPER_STUCK = "gripper_stuck"
+    # Top layer and cut.
+    FINGERS_NOT_CLOSED = "fingers_not_closed"
+    CUT_FAILED = "cut_failed"
+    BERRY_LOST = "berry_lost"
+    # Controller and hardware.
+    SENSOR_FAULT = "sensor_fault"
+    DRIVER_FAULT = "driver_fault"
+    EMERGENCY_STOP = "emergency_stop"
+    INTERRUPTED = "interrupted"
+
+    @property
+    def paper_category(self) -> str | None:
+        """``"<stage>.<n>"`` of the paper's Table 2, or ``None``."""
+        return _PAPER_CATEGORY.get(self)
+
+
+_PAPER_CATEGORY = {
+    FailureReason.TARGET_MOVED: "before.1",
+    FailureReason.LOCALISATION: "before.2",
+    FailureReason.TARGET_PUSHED: "bottom.1",
+    FailureReason.OBSTACLE_CAPTURED: "central.3",
+    FailureReason.BERRY_NOT_ENTERED: "central.2",
+    FailureReason.FINGERS_NOT_CLOSED: "top.1",
+}
+
+
+class Outcome(enum.Enum):
+    IN_PROGRESS = "in_progress"
+    SUCCESS = "success"
+    FAILURE = "failure"
+    SKIPPED = "skipped"  # a stage with nothing to do (no obstacles there)
+    INTERRUPTED = "interrupted"
+
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS runs (
+    id INTEGER PRIMARY KEY,
+    started_at REAL NOT NULL,
+    backend TEXT NOT NULL,
+    policy TEXT NOT NULL,
+    info TEXT NOT NULL
+);
+CREATE TABLE IF NOT EXISTS attempts (
+    id INTEGER PRIMARY KEY,
+    run_id INTEGER NOT NULL REFERENCES runs(id),
+    target_id INTEGER NOT NULL,
+    target TEXT NOT NULL,
+    started_at REAL NOT NULL,
+    ended_at REAL,
+    outcome TEXT NOT NULL,
+    failure_reason TEXT,
+    failure_stage TEXT,
+    manipulation_time_s REAL,
+    occupancy TEXT,
+    plan TEXT
+);
+CREATE TABLE IF NOT EXISTS stages (
+    attempt_id INTEGER NOT NULL REFERENCES attempts(id),
+    stage TEXT NOT NULL,
+    outcome TEXT NOT NULL,
+    obstacles INTEGER NOT NULL DEFAULT 0,
+    detail TEXT,
+    recorded_at REAL NOT NULL,
+    PRIMARY KEY (attempt_id, stage)
+);
+"""
+
+
+class RecordsError(RuntimeError):
+    """The database cannot be used (another schema version, not a database); names it."""
+
+
+def _json(value: Any) -> str:
+    def default(o: Any) -> Any:
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+        if isinstance(o, (np.integer, np.floating, np.bool_)):
+            return o.item()
+        if isinstance(o, enum.Enum):
+            return o.value
+        raise TypeError(f"cannot store {type(o).__name__} in a record")
+
+    return json.dumps(value, default=default, separators=(",", ":"))
+
+
+@dataclass(frozen=True)
+class StageRecord:
+    stage: str
+    outcome: Outcome
+    obstacles: int
+    detail: dict[str, Any] | None
+
+
+@dataclass(frozen=True)
+class AttemptRecord:
+    id: int
+    run_id: int
+    target_id: int
+    target: dict[str, Any]
+    started_at: float
+    ended_at: float | None
+    outcome: Outcome
+    failure_reason: str | None
+    failure_stage: str | None
+    manipulation_time_s: float | None
+    occupancy: Any
+    plan: Any
+    stages: dict[str, StageRecord]
+
+
+class AttemptStore:
+    """The attempt database. One per process; not shared between threads."""
+
+    def __init__(self, path: str | Path, clock: Any = time.time) -> None:
+        self.path = str(path)
+        self._clock = clock
+        try:
+            self._db = sqlite3.connect(self.path, isolation_level=None)
+            self._db.execute("PRAGMA journal_mode=WAL")
+            self._db.execute("PRAGMA synchronous=NORMAL")
+            self._db.execute("PRAGMA foreign_keys=ON")
+            self._db.executescript(_SCHEMA)
+            row = self._db.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
+        except sqlite3.DatabaseError as exc:
+            raise RecordsError(f"{self.path}: not a usable attempt database ({exc})") from None
+        if row is None:
+            self._db.execute(
+                "INSERT INTO meta (key, value) VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),)
+            )
+        elif int(row[0]) != SCHEMA_VERSION:
+            raise RecordsError(
+                f"{self.path}: schema version {row[0]}, this controller writes {SCHEMA_VERSION}"
+            )
+
+    # ---------------------------------------------------------------- writing
+
+    @contextmanager
+    def _tx(self) -> Iterator[sqlite3.Connection]:
+        self._db.execute("BEGIN IMMEDIATE")
+        try:
+            yield self._db
+        except BaseException:
+            self._db.execute("ROLLBACK")
+            raise
+        self._db.execute("COMMIT")
+
+    def start_run(self, backend: str, policy: str, info: Mapping[str, Any] | None = None) -> int:
+        with self._tx() as db:
+            cur = db.execute(
+                "INSERT INTO runs (started_at, backend, policy, info) VALUES (?, ?, ?, ?)",
+                (self._clock(), backend, policy, _json(dict(info or {}))),
+            )
+        return int(cur.lastrowid)
+
+    def start_attempt(
+        self, run_id: int, target_id: int, target: Mapping[str, Any], occupancy: Any = None
+    ) -> int:
+        with self._tx() as db:
+            cur = db.execute(
+                "INSERT INTO attempts (run_id, target_id, target, started_at, outcome, occupancy)"
+                " VALUES (?, ?, ?, ?, ?, ?)",
+                (
+                    run_id,
+                    target_id,
+                    _json(dict(target)),
+                    self._clock(),
+                    Outcome.IN_PROGRESS.value,
+                    None if occupancy is None else _json(occupancy),
+                ),
+            )
+        return int(cur.lastrowid)
+
+    def set_plan(self, attempt_id: int, plan: Any) -> None:
+        with self._tx() as db:
+            db.execute("UPDATE attempts SET plan = ? WHERE id = ?", (_json(plan), attempt_id))
+
+    def record_stage(
+        self,
+        attempt_id: int,
+        stage: str,
+        outcome: Outcome,
+        obstacles: int = 0,
+        detail: Mapping[str, Any] | None = None,
+    ) -> None:
+        """Record (or overwrite) the outcome of one stage of an attempt."""
+        if stage not in STAGES:
+            raise ValueError(f"unknown stage {stage!r} (expected one of {', '.join(STAGES)})")
+        with self._tx() as db:
+            db.execute(
+                "INSERT OR REPLACE INTO stages"
+                " (attempt_id, stage, outcome, obstacles, detail, recorded_at)"
+                " VALUES (?, ?, ?, ?, ?, ?)",
+                (
+                    attempt_id,
+                    stage,
+                    outcome.value,
+                    int(obstacles),
+                    None if detail is None else _json(dict(detail)),
+                    self._clock(),
+                ),
+            )
+
+    def finish_attempt(
+        self,
+        attempt_id: int,
+        outcome: Outcome,
+        failure_reason: FailureReason | None = None,
+        failure_stage: str | None = None,
+        manipulation_time_s: float | None = None,
+    ) -> None:
+        if outcome is Outcome.FAILURE and failure_reason is None:
+            raise ValueError("a failed attempt needs a failure reason")
+        with self._tx() as db:
+            db.execute(
+                "UPDATE attempts SET ended_at = ?, outcome = ?, failure_reason = ?,"
+                " failure_stage = ?, manipulation_time_s = ? WHERE id = ?",
+                (
+                    self._clock(),
+                    outcome.value,
+                    None if failure_reason is None else failure_reason.value,
+                    failure_stage,
+                    manipulation_time_s,
+                    attempt_id,
+                ),
+            )
+
+    def mark_interrupted(self) -> list[int]:
+        """Mark every attempt still ``in_progress`` (a crash, a power loss) as interrupted;
+        returns their ids."""
+        with self._tx() as db:
+            ids = [
+                int(r[0])
+                for r in db.execute(
+                    "SELECT id FROM attempts WHERE outcome = ?", (Outcome.IN_PROGRESS.value,)
+                )
+            ]
+            db.execute(
+                "UPDATE attempts SET outcome = ?, failure_reason = ?, ended_at = ?"
+                " WHERE outcome = ?",
+                (
+                    Outcome.INTERRUPTED.value,
+                    FailureReason.INTERRUPTED.value,
+                    self._clock(),
+                    Outcome.IN_PROGRESS.value,
+                ),
+            )
+        return ids
+
+    # ---------------------------------------------------------------- reading
+
+    def attempts(self, run_id: int | None = None) -> list[AttemptRecord]:
+        query = (
+            "SELECT id, run_id, target_id, target, started_at, ended_at, outcome, failure_reason,"
+            " failure_stage, manipulation_time_s, occupancy, plan FROM attempts"
+        )
+        args: tuple[Any, ...] = ()
+        if run_id is not None:
+            query += " WHERE run_id = ?"
+            args = (run_id,)
+        rows = self._db.execute(query + " ORDER BY id", args).fetchall()
+        stages: dict[int, dict[str, StageRecord]] = {}
+        for a_id, stage, outcome, obstacles, detail in self._db.execute(
+            "SELECT attempt_id, stage, outcome, obstacles, detail FROM stages"
+        ):
+            stages.setdefault(a_id, {})[stage] = StageRecord(
+                stage, Outcome(outcome), obstacles, None if detail is None else json.loads(detail)
+            )
+        return [
+            AttemptRecord(
+                id=r[0],
+                run_id=r[1],
+                target_id=r[2],
+                target=json.loads(r[3]),
+                started_at=r[4],
+                ended_at=r[5],
+                outcome=Outcome(r[6]),
+                failure_reason=r[7],
+                failure_stage=r[8],
+                manipulation_time_s=r[9],
+                occupancy=None if r[10] is None else json.loads(r[10]),
+                plan=None if r[11] is None else json.loads(r[11]),
+                stages=stages.get(r[0], {}),
+            )
+            for r in rows
+        ]
+
+    def close(self) -> None:
+        self._db.close()
+
+    def __enter__(self) -> AttemptStore:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
