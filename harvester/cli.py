@@ -120,6 +120,13 @@ def _config_show(args: argparse.Namespace, config: Config) -> int:
     return 0
 
 
+def _diagram(args: argparse.Namespace, config: Config) -> int:
+    from states.machine import mermaid  # the application layer may use the states package
+
+    print(mermaid())
+    return 0
+
+
 # --------------------------------------------------------------------------------------
 # Entry point
 # --------------------------------------------------------------------------------------
@@ -164,6 +171,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--gripper", metavar="X,Y,Z", help="current gripper tool point, m (default: in front)"
     )
     p_plan.set_defaults(func=_plan_command)
+
+    p_diagram = sub.add_parser(
+        "diagram", help="print the harvest state machine as a Mermaid diagram (from the code)"
+    )
+    p_diagram.set_defaults(func=_diagram)
     return parser
 
 

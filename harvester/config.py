@@ -267,6 +267,32 @@ class PerceptionConfig:
 
 
 @dataclass(frozen=True)
+class HarvestConfig:
+    """The harvest cycle: target choice, closed-loop alignment, delivery."""
+
+    align_tolerance: float = _field(
+        0.003, "re-localised target within this of the last estimate: aligned", unit="m", gt=0
+    )
+    align_max_iterations: int = _field(4, "re-localisations before giving up", ge=1, le=20)
+    match_radius: float = _field(
+        0.030, "a re-detected berry this close to the estimate is the same berry", unit="m", gt=0
+    )
+    attempted_radius: float = _field(
+        0.015, "a berry this close to an earlier attempt is not tried again", unit="m", gt=0
+    )
+    punnet: tuple[float, float, float] = _field(
+        (0.35, 0.05, 0.10), "where ripe berries are delivered (arm frame)", unit="m"
+    )
+    safe_z: float = _field(
+        0.08, "travel height below the canopy for moves between targets", unit="m", ge=0
+    )
+    max_attempts: int = _field(50, "attempts per plant section at most", ge=1)
+    sensor_timeout_s: float = _field(
+        1.5, "longest wait for fingers or cutter to report done", unit="s", gt=0
+    )
+
+
+@dataclass(frozen=True)
 class BackendConfig:
     """Which hardware backend the composition root builds (entry point group
     ``harvester.backends``)."""
@@ -298,6 +324,7 @@ class Config:
     gripper: GripperConfig = field(default_factory=GripperConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
     perception: PerceptionConfig = field(default_factory=PerceptionConfig)
+    harvest: HarvestConfig = field(default_factory=HarvestConfig)
     backend: BackendConfig = field(default_factory=BackendConfig)
     logging: LoggingConfig = field(default_factory=LoggingConfig)
 

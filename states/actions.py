@@ -1,0 +1,114 @@
+"""What the stages do with the hardware: straight moves with monitors, sensor waits.
+
+A stage that cannot go on raises :class:`StageAbort` with a named reason; a device fault or
+an e-stop surfaces as :class:`~harvester.hardware.DeviceFault` /
+:class:`~harvester.hardware.EmergencyStop`. The machine turns the first into ``abort`` and
+the others into ``fault``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from harvester.hardware import DeviceFault, EmergencyStop, GripperReading
+from harvester.motion.executor import CycleInfo, ExecutionResult, Monitor
+from harvester.motion.scara import UnreachableError
+from harvester.records import FailureReason
+from states.context import Context
+
+
+class StageAbort(Exception):
+    """The attempt cannot go on; the arm is at rest (the executor braked)."""
+
+    def __init__(self, reason: FailureReason, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+        self.message = message
+
+
+def move_through(
+    ctx: Context,
+    waypoints: np.ndarray,
+    monitor: Monitor | None = None,
+    reasons: dict[str, FailureReason] | None = None,
+) -> ExecutionResult:
+    """Move from where the tool is now through ``waypoints`` ``(K, 3)`` in straight lines.
+
+    A monitor's stop reason (a ``FailureReason`` value) becomes a :class:`StageAbort`;
+    faults and e-stops raise the hardware errors.
+    """
+    start = ctx.tool_point()
+    path = np.vstack([start, np.asarray(waypoints, dtype=float).reshape(-1, 3)])
+    try:
+        trajectory = ctx.planner.plan(path)
+    except UnreachableError as exc:
+        raise StageAbort(FailureReason.UNREACHABLE, str(exc)) from None
+    result = ctx.executor.execute(trajectory, monitor)
+    if result.completed:
+        return result
+    if result.source == "estop":
+        raise EmergencyStop(result.reason or "emergency stop")
+    if result.source in ("fault", "hardware_error"):
+        raise DeviceFault(result.reason or result.source)
+    reason_text = result.reason or "monitor"
+    try:
+        reason = FailureReason(reason_text)
+    except ValueError:
+        reason = FailureReason.SENSOR_FAULT
+    raise StageAbort(reason, f"stopped during motion: {reason_text}")
+
+
+def check_gripper(reading: GripperReading) -> None:
+    """A gripper that reports a fault stops everything."""
+    if reading.fault:
+        raise DeviceFault(f"gripper: {reading.fault}")
+
+
+def wait_for(
+    ctx: Context, done: Callable[[GripperReading], bool], timeout: float, period: float = 0.01
+) -> GripperReading:
+    """Poll the gripper until ``done(reading)`` or ``timeout`` seconds pass; the last
+    reading either way."""
+    dev = ctx.devices
+    deadline = dev.clock() + timeout
+    reading = dev.gripper.read()
+    while not done(reading) and dev.clock() < deadline:
+        dev.sleep(period)
+        reading = dev.gripper.read()
+        check_gripper(reading)
+    return reading
+
+
+def gripper_monitor(
+    ctx: Context, check: Callable[[GripperReading], FailureReason | None]
+) -> Monitor:
+    """A per-cycle monitor from a gripper check: the check's reason stops the motion."""
+
+    def monitor(_: CycleInfo) -> str | None:
+        reading = ctx.devices.gripper.read()
+        if reading.fault:
+            return FailureReason.SENSOR_FAULT.value
+        reason = check(reading)
+        return None if reason is None else reason.value
+
+    return monitor
+
+
+def off_centre(ctx: Context) -> Callable[[GripperReading], FailureReason | None]:
+    """While swallowing: a berry far off the gripper axis means an obstacle came in with it
+    (or instead of it)."""
+    limit = ctx.config.gripper.max_berry_offset
+
+    def check(r: GripperReading) -> FailureReason | None:
+        if r.berry_present and float(np.hypot(*r.berry_offset)) > limit:
+            return FailureReason.OBSTACLE_CAPTURED
+        return None
+
+    return check
+
+
+def berry_kept(r: GripperReading) -> FailureReason | None:
+    """While dragging or retreating with the berry: it must stay inside."""
+    return None if r.berry_present else FailureReason.BERRY_LOST

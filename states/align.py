@@ -1,0 +1,63 @@
+"""``align``: closed-loop alignment below the target.
+
+Move below the target at the plan's entry height, capture again, re-localise the same berry
+(it may have swung after earlier picks), and repeat until two estimates agree within
+``harvest.align_tolerance``; then plan the separation from the settled estimate. A berry
+that cannot be found again, or does not settle, aborts with ``target_moved``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from harvester.perception.pipeline import Target
+from harvester.records import FailureReason
+from states.actions import StageAbort, move_through
+from states.context import Context
+from states.detect import locate
+
+
+def below(ctx: Context, target: Target) -> np.ndarray:
+    """Travel path from the tool to straight below the target's entry point: down to the
+    travel height, across, and up to the entry height."""
+    plan = ctx.policy.plan(target, ctx.config.separation, ctx.tool_point())
+    entry = plan.waypoints[0]
+    here = ctx.tool_point()
+    safe = min(ctx.config.harvest.safe_z, float(entry[2]))
+    return np.array([[here[0], here[1], min(here[2], safe)], [entry[0], entry[1], safe], entry])
+
+
+def run(ctx: Context) -> str:
+    attempt = ctx.attempt
+    assert attempt is not None
+    h = ctx.config.harvest
+    estimate = attempt.target
+    move_through(ctx, below(ctx, estimate))
+    for _ in range(h.align_max_iterations):
+        found = [
+            t for t in locate(ctx) if np.linalg.norm(t.centre - estimate.centre) <= h.match_radius
+        ]
+        if not found:
+            raise StageAbort(FailureReason.TARGET_MOVED, "the target was not found again")
+        new = min(found, key=lambda t: float(np.linalg.norm(t.centre - estimate.centre)))
+        error = float(np.linalg.norm(new.centre - estimate.centre))
+        ctx.log.info("align", attempt=attempt.record_id, error_mm=round(error * 1000, 2))
+        estimate = new
+        if error <= h.align_tolerance:
+            attempt.target = estimate
+            attempt.plan = ctx.policy.plan(estimate, ctx.config.separation, ctx.tool_point())
+            ctx.store.set_plan(attempt.record_id, plan_record(attempt.plan))
+            move_through(ctx, attempt.plan.waypoints[:1])
+            return "aligned"
+        move_through(ctx, below(ctx, estimate))
+    raise StageAbort(FailureReason.TARGET_MOVED, "the target did not settle")
+
+
+def plan_record(plan) -> dict:
+    return {
+        "bottom": {"kind": plan.bottom.kind, "direction": plan.bottom.direction},
+        "central": [{"kind": u.kind, "direction": u.direction} for u in plan.central],
+        "top": None if plan.top is None else {"direction": plan.top.direction},
+        "waypoints": plan.waypoints,
+        "stages": list(plan.stages),
+    }

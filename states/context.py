@@ -1,0 +1,115 @@
+"""What the stages of the harvest cycle hand each other."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from harvester.config import Config
+from harvester.geometry import Transform
+from harvester.hardware import Arm, Camera, Gripper
+from harvester.motion.executor import TrajectoryExecutor
+from harvester.motion.scara import ScaraKinematics
+from harvester.motion.trajectory import TrajectoryPlanner
+from harvester.perception.detector import Detector
+from harvester.perception.pipeline import Target, make_detector
+from harvester.planning.separation import SeparationPlan
+from harvester.records import AttemptStore, FailureReason, Outcome
+from states.policies import Policy
+
+
+@dataclass
+class Devices:
+    """The robot as the controller sees it: three Protocols, the camera's extrinsics, and
+    the clock. ``sleep(dt)`` waits ``dt`` seconds: real time on hardware, simulated time in
+    the simulator (it advances the physics)."""
+
+    arm: Arm
+    gripper: Gripper
+    camera: Camera
+    camera_to_arm: Transform
+    clock: Callable[[], float]
+    sleep: Callable[[float], None]
+    name: str = "unknown"
+
+
+@dataclass
+class Attempt:
+    """One target being picked."""
+
+    target: Target
+    record_id: int
+    started: float
+    plan: SeparationPlan | None = None
+    stages: dict[str, Outcome] = field(default_factory=dict)
+
+
+@dataclass
+class AttemptSummary:
+    """How an attempt ended (for the run summary)."""
+
+    record_id: int
+    target_centre: np.ndarray
+    success: bool
+    failure_reason: FailureReason | None
+    failure_stage: str | None
+    manipulation_time_s: float
+    stages: dict[str, Outcome]
+    obstacles: dict[str, int]
+
+
+@dataclass
+class Context:
+    """Shared state of one harvest run."""
+
+    config: Config
+    devices: Devices
+    policy: Policy
+    store: AttemptStore
+    run_id: int
+    kinematics: ScaraKinematics
+    planner: TrajectoryPlanner
+    executor: TrajectoryExecutor
+    detector: Detector
+    log: Any
+    attempted: list[np.ndarray] = field(default_factory=list)
+    attempt: Attempt | None = None
+    failure: tuple[FailureReason, str, str] | None = None  # reason, stage, message
+    fault: str | None = None
+    history: list[str] = field(default_factory=list)
+    results: list[AttemptSummary] = field(default_factory=list)
+    candidates: list[Target] = field(default_factory=list)
+
+    @classmethod
+    def create(
+        cls,
+        config: Config,
+        devices: Devices,
+        policy: Policy,
+        store: AttemptStore,
+        run_id: int,
+        log: Any,
+        detector: Detector | None = None,
+    ) -> Context:
+        kin = ScaraKinematics.from_config(config.arm)
+        return cls(
+            config=config,
+            devices=devices,
+            policy=policy,
+            store=store,
+            run_id=run_id,
+            kinematics=kin,
+            planner=TrajectoryPlanner.from_config(config.motion, kin),
+            executor=TrajectoryExecutor(
+                devices.arm, config.motion, clock=devices.clock, sleep=devices.sleep
+            ),
+            detector=detector or make_detector(config.perception),
+            log=log,
+        )
+
+    def tool_point(self) -> np.ndarray:
+        """The gripper's tool point now (from the measured joints)."""
+        return self.kinematics.fk(np.asarray(self.devices.arm.read_state().position))

@@ -1,0 +1,36 @@
+"""``cut``: close the fingers, check the berry is inside and the fingers closed fully, cut.
+
+Fingers that stop short of closed mean an obstacle is caught between them
+(``fingers_not_closed``); a cutter that does not report done, or jams, is ``cut_failed``.
+"""
+
+from __future__ import annotations
+
+from harvester.hardware import CutterState
+from harvester.records import FailureReason, Outcome
+from states.actions import StageAbort, wait_for
+from states.context import Context
+from states.separate import record
+
+
+def run(ctx: Context) -> str:
+    g = ctx.config.gripper
+    timeout = ctx.config.harvest.sensor_timeout_s
+    gripper = ctx.devices.gripper
+    gripper.close()
+    reading = wait_for(ctx, lambda r: r.finger_opening <= g.closed_tolerance, timeout)
+    if reading.finger_opening > g.closed_tolerance:
+        raise StageAbort(
+            FailureReason.FINGERS_NOT_CLOSED,
+            f"fingers stopped at {reading.finger_opening:.2f} open",
+        )
+    if not reading.berry_present:
+        raise StageAbort(FailureReason.BERRY_LOST, "the berry left the gripper before the cut")
+    gripper.cut()
+    reading = wait_for(ctx, lambda r: r.cutter in (CutterState.DONE, CutterState.JAMMED), timeout)
+    if reading.cutter is not CutterState.DONE:
+        raise StageAbort(FailureReason.CUT_FAILED, f"cutter {reading.cutter.value}")
+    assert ctx.attempt is not None
+    if ctx.attempt.plan is not None and ctx.attempt.plan.top is None:
+        record(ctx, "top", Outcome.SUCCESS, drag=None)
+    return "cut"

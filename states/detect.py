@@ -1,0 +1,82 @@
+"""``detect``: capture a frame, find ripe berries, choose the next target.
+
+The next target is the lowest reachable ripe berry not attempted yet: the lowest berries
+are the obstacles below the others, so picking them first clears the way.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from harvester.hardware import HardwareError, RGBDFrame
+from harvester.motion.scara import UnreachableError
+from harvester.perception.pipeline import Target, perceive
+from states.context import Attempt, Context
+
+#: Camera captures tried before a missing frame becomes a fault.
+CAPTURE_TRIES = 3
+
+
+def capture(ctx: Context) -> RGBDFrame:
+    """A frame, retrying dropped ones; the last error when every try fails."""
+    error: HardwareError | None = None
+    for _ in range(CAPTURE_TRIES):
+        try:
+            return ctx.devices.camera.capture()
+        except HardwareError as exc:
+            error = exc
+            ctx.log.warning("frame_dropped", error=str(exc))
+    assert error is not None
+    raise error
+
+
+def locate(ctx: Context) -> list[Target]:
+    """The ripe berries in a fresh frame (arm frame)."""
+    frame = capture(ctx)
+    return perceive(frame, ctx.devices.camera_to_arm, ctx.config, ctx.detector)
+
+
+def reachable(ctx: Context, target: Target) -> str | None:
+    """``None`` if every waypoint of the target's plan can be reached, else why not."""
+    plan = ctx.policy.plan(target, ctx.config.separation, ctx.tool_point())
+    try:
+        ctx.kinematics.ik_many(plan.waypoints)
+    except UnreachableError as exc:
+        return str(exc)
+    return None
+
+
+def attempted(ctx: Context, target: Target) -> bool:
+    radius = ctx.config.harvest.attempted_radius
+    return any(np.linalg.norm(target.centre - c) < radius for c in ctx.attempted)
+
+
+def run(ctx: Context) -> str:
+    if len(ctx.results) >= ctx.config.harvest.max_attempts:
+        return "finished"
+    targets = locate(ctx)
+    candidates = []
+    for t in targets:
+        if attempted(ctx, t):
+            continue
+        why = reachable(ctx, t)
+        if why is not None:
+            ctx.log.info("target_unreachable", centre=t.centre.round(4).tolist(), reason=why)
+            ctx.attempted.append(t.centre)
+            continue
+        candidates.append(t)
+    ctx.log.info("detected", berries=len(targets), candidates=len(candidates))
+    if not candidates:
+        return "finished"
+    target = min(candidates, key=lambda t: float(t.box.lo[2]))
+    ctx.candidates = candidates
+    record = ctx.store.start_attempt(
+        ctx.run_id,
+        target.id,
+        {"centre": target.centre, "box": [target.box.lo, target.box.hi], "score": target.score},
+        target.occupancy,
+    )
+    ctx.attempted.append(target.centre)
+    ctx.attempt = Attempt(target=target, record_id=record, started=ctx.devices.clock())
+    ctx.log.info("target_chosen", attempt=record, centre=target.centre.round(4).tolist())
+    return "target_found"

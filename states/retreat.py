@@ -1,0 +1,58 @@
+"""``retreat`` (the cycle's return): down out of the canopy, deliver to the punnet, next."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from harvester.records import Outcome
+from states.actions import berry_kept, gripper_monitor, move_through, wait_for
+from states.context import AttemptSummary, Context
+from states.separate import obstacles, record
+
+
+def down_and_away(ctx: Context) -> np.ndarray:
+    """Straight down to the travel height, then across to the punnet."""
+    here = ctx.tool_point()
+    safe = ctx.config.harvest.safe_z
+    punnet = np.array(ctx.config.harvest.punnet)
+    return np.array([[here[0], here[1], safe], [punnet[0], punnet[1], safe], punnet])
+
+
+def finish(ctx: Context, success: bool) -> None:
+    """Close the attempt's record and add it to the run summary."""
+    attempt = ctx.attempt
+    assert attempt is not None
+    elapsed = ctx.devices.clock() - attempt.started
+    reason, stage = (None, None)
+    if not success and ctx.failure is not None:
+        reason, stage, _ = ctx.failure
+    ctx.store.finish_attempt(
+        attempt.record_id,
+        Outcome.SUCCESS if success else Outcome.FAILURE,
+        reason,
+        stage,
+        elapsed,
+    )
+    record(ctx, "whole", Outcome.SUCCESS if success else Outcome.FAILURE)
+    ctx.results.append(
+        AttemptSummary(
+            record_id=attempt.record_id,
+            target_centre=attempt.target.centre,
+            success=success,
+            failure_reason=reason,
+            failure_stage=stage,
+            manipulation_time_s=elapsed,
+            stages=dict(attempt.stages),
+            obstacles=obstacles(attempt.target.occupancy),
+        )
+    )
+    ctx.attempt = None
+    ctx.failure = None
+
+
+def run(ctx: Context) -> str:
+    move_through(ctx, down_and_away(ctx), gripper_monitor(ctx, berry_kept))
+    ctx.devices.gripper.open()
+    wait_for(ctx, lambda r: not r.berry_present, ctx.config.harvest.sensor_timeout_s)
+    finish(ctx, success=True)
+    return "delivered"

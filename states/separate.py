@@ -1,0 +1,91 @@
+"""``separate``: the parent stage of the three separation children (paper secs. 2.2-2.4).
+
+* ``bottom_push``: open the fingers below layer 4 and push (single or zig-zag) as planned;
+* ``upward_zigzag``: rise through layers 3 and 2 (zig-zag where planned) to swallow the
+  berry, watching the IR sensors: a berry far off-centre means an obstacle came in too; at
+  the top the berry must be inside;
+* ``drag``: with the berry inside, drag towards the free side while rising, push back.
+
+Each child plans nothing itself: the plan was made in ``align`` from the settled target.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from harvester.records import FailureReason, Outcome
+from states.actions import (
+    StageAbort,
+    berry_kept,
+    gripper_monitor,
+    move_through,
+    off_centre,
+    wait_for,
+)
+from states.context import Context
+
+#: The separation stage each state belongs to, for the records.
+STAGE_OF = {
+    "separate.bottom_push": "bottom",
+    "separate.upward_zigzag": "central",
+    "separate.drag": "top",
+    "cut": "top",
+    "retreat": "whole",
+}
+
+
+def obstacles(occupancy: np.ndarray) -> dict[str, int]:
+    """Occupied blocks per stage: layer 4; the outer blocks of layers 3 and 2; layer 1."""
+    occ = np.asarray(occupancy, dtype=bool)
+    outer = occ.copy()
+    outer[:, 1, 1] = False
+    return {
+        "bottom": int(occ[3].sum()),
+        "central": int(outer[1].sum() + outer[2].sum()),
+        "top": int(occ[0].sum()),
+    }
+
+
+def record(ctx: Context, stage: str, outcome: Outcome, **detail: object) -> None:
+    attempt = ctx.attempt
+    assert attempt is not None
+    attempt.stages[stage] = outcome
+    n = obstacles(attempt.target.occupancy).get(stage, 0)
+    ctx.store.record_stage(attempt.record_id, stage, outcome, n, detail or None)
+
+
+def _plan(ctx: Context):
+    assert ctx.attempt is not None and ctx.attempt.plan is not None
+    return ctx.attempt.plan
+
+
+def bottom_push(ctx: Context) -> str:
+    plan = _plan(ctx)
+    g = ctx.config.gripper
+    ctx.devices.gripper.open()
+    wait_for(
+        ctx,
+        lambda r: r.finger_opening >= 1.0 - g.closed_tolerance,
+        ctx.config.harvest.sensor_timeout_s,
+    )
+    move_through(ctx, plan.stage("bottom"))
+    record(ctx, "bottom", Outcome.SUCCESS, kind=plan.bottom.kind)
+    return "pushed"
+
+
+def upward_zigzag(ctx: Context) -> str:
+    plan = _plan(ctx)
+    move_through(ctx, plan.stage("central"), gripper_monitor(ctx, off_centre(ctx)))
+    reading = wait_for(ctx, lambda r: r.berry_present, 0.2)
+    if not reading.berry_present:
+        raise StageAbort(FailureReason.BERRY_NOT_ENTERED, "no berry inside the gripper")
+    kinds = [u.kind for u in plan.central]
+    record(ctx, "central", Outcome.SUCCESS, kinds=kinds)
+    return "swallowed" if plan.top is None else "swallowed_drag"
+
+
+def drag(ctx: Context) -> str:
+    plan = _plan(ctx)
+    move_through(ctx, plan.stage("top"), gripper_monitor(ctx, berry_kept))
+    record(ctx, "top", Outcome.SUCCESS, drag=plan.top.direction if plan.top else None)
+    return "dragged"

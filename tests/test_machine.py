@@ -1,0 +1,112 @@
+"""The harvest state machine on fake devices: sequences of states, aborts, faults, records."""
+
+from __future__ import annotations
+
+import numpy as np
+import structlog
+from cycle_fakes import Sphere, rig
+
+from harvester.config import Config
+from harvester.records import AttemptStore, Outcome
+from states.context import Context
+from states.machine import TRANSITIONS, HarvestMachine, mermaid
+from states.policies import get_policy
+
+CONFIG = Config()
+
+
+def make(tmp_path, spheres, policy="paper", **kw):
+    r = rig(spheres, CONFIG, **kw)
+    store = AttemptStore(tmp_path / "h.db", clock=r.world.clock)
+    run = store.start_run("fake", policy)
+    ctx = Context.create(CONFIG, r.devices, get_policy(policy), store, run, structlog.get_logger())
+    return r, store, HarvestMachine(ctx)
+
+
+def berry(x, y, z, r=0.015):
+    return Sphere(np.array([x, y, z]), r)
+
+
+def compact(history):
+    out = []
+    for s in history:
+        if not out or out[-1] != s:
+            out.append(s)
+    return out
+
+
+def test_two_isolated_berries_are_picked_in_order(tmp_path):
+    r, store, m = make(tmp_path, [berry(0.06, 0.40, 0.32), berry(-0.04, 0.42, 0.28)])
+    assert m.run() == "done"
+    cycle = ["detect", "align", "separate.bottom_push", "separate.upward_zigzag", "cut", "retreat"]
+    assert compact(m.ctx.history) == ["idle", *cycle, *cycle, "detect"]
+    assert [res.success for res in m.ctx.results] == [True, True]
+    # Lowest first.
+    assert m.ctx.results[0].target_centre[2] < m.ctx.results[1].target_centre[2]
+    recs = store.attempts()
+    assert [a.outcome for a in recs] == [Outcome.SUCCESS, Outcome.SUCCESS]
+    assert set(recs[0].stages) == {"bottom", "central", "top", "whole"}
+    assert recs[0].plan["bottom"]["kind"] == "none"
+    assert all(s.picked for s in r.world.spheres)
+
+
+def test_blind_gripper_aborts_and_the_next_target_is_tried(tmp_path):
+    r, store, m = make(tmp_path, [berry(0.06, 0.40, 0.32), berry(-0.04, 0.42, 0.28)], blind=True)
+    assert m.run() == "done"
+    assert compact(m.ctx.history).count("abort") == 2
+    recs = store.attempts()
+    assert [a.failure_reason for a in recs] == ["berry_not_entered"] * 2
+    assert [a.failure_stage for a in recs] == ["central"] * 2
+    assert recs[0].stages["bottom"].outcome is Outcome.SUCCESS
+    # The arm ended safe: below the canopy, at the travel height.
+    assert r.arm.tool()[2] <= CONFIG.harvest.safe_z + 1e-6
+
+
+def test_fingers_that_cannot_close_abort_in_the_top_stage(tmp_path):
+    _, store, m = make(tmp_path, [berry(0.0, 0.40, 0.30)], block_fingers=True)
+    assert m.run() == "done"
+    (rec,) = store.attempts()
+    assert rec.failure_reason == "fingers_not_closed" and rec.failure_stage == "top"
+
+
+def test_estop_ends_in_fault_and_records_the_attempt(tmp_path):
+    r, store, m = make(tmp_path, [berry(0.0, 0.40, 0.30)], estop_after=60)
+    assert m.run() == "fault"
+    assert m.ctx.history[-1] == "fault"
+    (rec,) = store.attempts()
+    assert rec.outcome is Outcome.FAILURE and rec.failure_reason == "emergency_stop"
+    # Only an explicit reset leaves the fault state.
+    assert m.step() == "fault"
+    r.arm.estop = False
+    m.reset()
+    assert m.state == "idle"
+
+
+def test_dropped_frames_are_retried(tmp_path):
+    _, _, m = make(tmp_path, [berry(0.0, 0.40, 0.30)], drop_first=2)
+    assert m.run() == "done"
+    assert m.ctx.results[0].success
+
+
+def test_none_policy_rises_straight(tmp_path):
+    obstacle = Sphere(np.array([0.0, 0.408, 0.255]), 0.015, ripe=False)
+    _, store, m = make(tmp_path, [berry(0.0, 0.40, 0.30), obstacle], policy="none")
+    m.run()
+    (rec,) = store.attempts()
+    assert rec.plan["bottom"]["kind"] == "none"
+    assert np.array(rec.occupancy)[3, 1, 1]  # the obstacle was seen, and ignored
+
+
+def test_paper_policy_pushes_the_obstacle_below(tmp_path):
+    obstacle = Sphere(np.array([0.0, 0.408, 0.255]), 0.015, ripe=False)
+    _, store, m = make(tmp_path, [berry(0.0, 0.40, 0.30), obstacle])
+    m.run()
+    (rec,) = store.attempts()
+    assert rec.plan["bottom"]["kind"] == "single"  # only C_C occupied: along the gripper path
+
+
+def test_diagram_comes_from_the_machine():
+    text = mermaid()
+    for t in TRANSITIONS:
+        assert f": {t['trigger']}" in text
+    assert "separate__upward_zigzag --> separate__drag : swallowed_drag" in text
