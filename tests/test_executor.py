@@ -1,0 +1,207 @@
+"""Trajectory executor against a recording fake arm and a fake clock (no real sleeping)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import ruckig
+from fakes import FakeClock, RecordingArm, pick_path
+
+from harvester.config import ArmConfig, MotionConfig
+from harvester.hardware import Arm
+from harvester.motion.executor import CycleInfo, TrajectoryExecutor
+from harvester.motion.scara import ScaraKinematics
+from harvester.motion.trajectory import JointTrajectory, MotionLimits, TrajectoryPlanner
+
+KIN = ScaraKinematics.from_config(ArmConfig())
+MOTION = MotionConfig()
+LIMITS = MotionLimits.from_config(MOTION)
+PERIOD = 1.0 / MOTION.control_rate_hz
+TOL = 1.01
+
+
+@pytest.fixture(scope="module")
+def traj() -> JointTrajectory:
+    return TrajectoryPlanner.from_config(MOTION, KIN).plan(pick_path())
+
+
+def make(traj: JointTrajectory, **kw) -> tuple[RecordingArm, FakeClock, TrajectoryExecutor]:
+    clock = FakeClock()
+    arm = RecordingArm(traj.start_position, clock, **kw)
+    assert isinstance(arm, Arm)
+    return arm, clock, TrajectoryExecutor(arm, MOTION, clock=clock, sleep=clock.sleep)
+
+
+def assert_stream_within_limits(arm: RecordingArm, start: np.ndarray) -> None:
+    """The streamed setpoints, and finite differences of them, stay within the limits."""
+    q = np.vstack((start, arm.positions()))
+    v = np.vstack((np.zeros(3), arm.velocities()))
+    a = np.vstack((np.zeros(3), arm.accelerations()))
+    assert np.all(np.abs(v) <= TOL * LIMITS.joint_velocity)
+    assert np.all(np.abs(a) <= TOL * LIMITS.joint_acceleration)
+    jerk = np.diff(a, axis=0) / PERIOD
+    assert np.all(np.abs(jerk) <= TOL * LIMITS.joint_jerk)
+    fd_v = np.diff(q, axis=0) / PERIOD
+    assert np.all(np.abs(fd_v) <= TOL * LIMITS.joint_velocity)
+    fd_a = np.diff(fd_v, axis=0) / PERIOD
+    assert np.all(np.abs(fd_a) <= TOL * LIMITS.joint_acceleration)
+
+
+def test_streams_the_whole_trajectory_at_the_control_rate(traj) -> None:
+    arm, _, ex = make(traj)
+    seen: list[CycleInfo] = []
+    result = ex.execute(traj, monitor=lambda info: seen.append(info))
+    assert result.completed and result.source == "completed" and result.reason is None
+    n = len(traj.sample_at_rate(MOTION.control_rate_hz).time) - 1
+    assert result.cycles == len(arm.setpoints) == n == len(seen)
+    expected = traj.sample_at_rate(MOTION.control_rate_hz)
+    np.testing.assert_allclose(arm.positions(), expected.position[1:], atol=1e-12)
+    np.testing.assert_allclose(arm.velocities()[-1], 0.0, atol=1e-12)
+    np.testing.assert_allclose(result.final_point, pick_path()[-1], atol=1e-9)
+    # one setpoint per period on the (fake) clock, no deadline missed
+    times = np.array([s.time for s in arm.setpoints])
+    np.testing.assert_allclose(np.diff(times), PERIOD, atol=1e-9)
+    assert result.deadline_misses == 0
+    assert result.elapsed == pytest.approx(n * PERIOD)
+    assert seen[0].index == 1 and seen[0].time == pytest.approx(PERIOD)
+    np.testing.assert_allclose(seen[5].point, KIN.fk(seen[5].setpoint), atol=1e-12)
+    assert arm.stop_calls == 0
+    assert_stream_within_limits(arm, traj.start_position)
+
+
+def _moving_index(traj: JointTrajectory, what: str = "speed") -> int:
+    """A cycle index where the arm moves fastest, or accelerates / jerks hardest while
+    moving."""
+    smp = traj.sample_at_rate(MOTION.control_rate_hz)
+    usage = {
+        "speed": np.abs(smp.velocity) / LIMITS.joint_velocity,
+        "acceleration": np.abs(smp.acceleration) / LIMITS.joint_acceleration,
+        "jerk": np.abs(smp.jerk) / LIMITS.joint_jerk,
+    }[what]
+    moving = (np.abs(smp.velocity) / LIMITS.joint_velocity).max(axis=1) > 0.2
+    return int(np.argmax(np.where(moving, usage.max(axis=1), -1.0))) + 1
+
+
+@pytest.mark.parametrize("when", ["speed", "acceleration", "jerk"])
+def test_monitor_stop_decelerates_within_limits_and_ends_at_rest(traj, when) -> None:
+    arm, _, ex = make(traj)
+    stop_at = _moving_index(traj, when)
+
+    def monitor(info: CycleInfo) -> str | None:
+        return "berry_lost" if info.index == stop_at else None
+
+    result = ex.execute(traj, monitor=monitor)
+    assert not result.completed
+    assert result.source == "monitor" and result.reason == "berry_lost"
+    assert result.stop_time == pytest.approx((stop_at - 1) * PERIOD)
+    braking = arm.setpoints[stop_at - 1:]
+    assert len(braking) > 3  # a ramp, not an instantaneous halt
+    np.testing.assert_allclose(braking[-1].velocity, 0.0, atol=1e-9)
+    np.testing.assert_allclose(braking[-1].acceleration, 0.0, atol=1e-9)
+    # it moved on while braking and stopped there
+    before = arm.setpoints[stop_at - 2].position
+    moved = np.linalg.norm(KIN.fk(braking[-1].position) - KIN.fk(before))
+    assert moved > 1e-4
+    np.testing.assert_allclose(result.final_setpoint, braking[-1].position)
+    np.testing.assert_allclose(result.final_point, KIN.fk(braking[-1].position))
+    np.testing.assert_allclose(result.final_state.velocity, 0.0, atol=1e-9)
+    assert_stream_within_limits(arm, traj.start_position)
+    assert arm.stop_calls == 0
+
+
+def test_fault_stops_smoothly(traj) -> None:
+    stop_at = _moving_index(traj)
+    arm, _, ex = make(traj, fault_after=stop_at)
+    result = ex.execute(traj)
+    assert result.source == "fault" and result.reason == "overcurrent_joint2"
+    assert len(arm.setpoints) > stop_at + 3
+    np.testing.assert_allclose(arm.setpoints[-1].velocity, 0.0, atol=1e-9)
+    assert_stream_within_limits(arm, traj.start_position)
+
+
+def test_estop_sends_nothing_more(traj) -> None:
+    stop_at = _moving_index(traj)
+    arm, _, ex = make(traj, estop_after=stop_at)
+    result = ex.execute(traj)
+    assert result.source == "estop" and not result.completed
+    assert len(arm.setpoints) == stop_at
+    assert arm.stop_calls == 0
+    assert result.final_state.estop
+
+
+def test_estop_during_braking_ends_the_stop(traj) -> None:
+    stop_at = _moving_index(traj)
+    arm, _, ex = make(traj, fault_after=stop_at, estop_after=stop_at + 3)
+    result = ex.execute(traj)
+    assert result.source == "estop" and "overcurrent" in result.reason
+    assert len(arm.setpoints) == stop_at + 3
+
+
+def test_monitor_that_raises_still_stops_smoothly(traj) -> None:
+    arm, _, ex = make(traj)
+
+    def monitor(info: CycleInfo) -> str | None:
+        if info.index == 40:
+            raise RuntimeError("sensor unplugged")
+        return None
+
+    result = ex.execute(traj, monitor=monitor)
+    assert result.source == "monitor_error" and "sensor unplugged" in result.reason
+    np.testing.assert_allclose(arm.setpoints[-1].velocity, 0.0, atol=1e-9)
+    assert_stream_within_limits(arm, traj.start_position)
+
+
+def test_hardware_error_asks_the_drive_to_stop(traj) -> None:
+    arm, _, ex = make(traj, fail_after=30)
+    result = ex.execute(traj)
+    assert result.source == "hardware_error" and "serial link lost" in result.reason
+    assert arm.stop_calls == 1
+    assert len(arm.setpoints) == 30
+
+
+def test_deadline_misses_are_counted_and_the_schedule_recovers(traj) -> None:
+    arm, _, ex = make(traj, slow_cycles={10: 1.5 * PERIOD, 20: 3.5 * PERIOD})
+    result = ex.execute(traj)
+    assert result.completed
+    assert result.deadline_misses == 2
+    assert result.worst_lateness == pytest.approx(2.5 * PERIOD)
+    times = np.array([s.time for s in arm.setpoints])
+    # after the long overrun the next cycles are spaced one period again (no burst)
+    np.testing.assert_allclose(np.diff(times[22:40]), PERIOD, atol=1e-9)
+
+
+def test_refuses_to_start_away_from_the_trajectory(traj) -> None:
+    clock = FakeClock()
+    arm = RecordingArm(traj.start_position + np.array([0.0, 0.01, 0.0]), clock)
+    ex = TrajectoryExecutor(arm, MOTION, clock=clock, sleep=clock.sleep)
+    with pytest.raises(ValueError, match=r"joint 2 is off by 0\.01000"):
+        ex.execute(traj)
+    assert arm.setpoints == []
+
+
+def test_does_not_start_when_faulted_or_estopped(traj) -> None:
+    arm, _, ex = make(traj, fault_after=0)
+    assert ex.execute(traj).source == "fault"
+    arm2, _, ex2 = make(traj, estop_after=0)
+    assert ex2.execute(traj).source == "estop"
+    assert arm.setpoints == [] and arm2.setpoints == []
+
+
+def test_stop_uses_ruckig_online_without_waypoints(traj, monkeypatch, capfd) -> None:
+    calls = {"update": 0}
+
+    class SpyRuckig(ruckig.Ruckig):
+        def update(self, inp, out):  # type: ignore[no-untyped-def]
+            calls["update"] += 1
+            assert len(inp.intermediate_positions) == 0
+            assert inp.control_interface == ruckig.ControlInterface.Velocity
+            return super().update(inp, out)
+
+    monkeypatch.setattr(ruckig, "Ruckig", SpyRuckig)
+    arm, _, ex = make(traj)
+    capfd.readouterr()
+    result = ex.execute(traj, monitor=lambda info: "stop" if info.index == 50 else None)
+    assert result.source == "monitor"
+    assert calls["update"] == len(arm.setpoints) - 49
+    out, err = capfd.readouterr()
+    assert out == "" and err == ""

@@ -1,0 +1,260 @@
+"""Cartesian straight-line trajectories: straightness, waypoints, limits, ruckig usage."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import numpy as np
+import pytest
+import ruckig
+from fakes import pick_path
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+
+import harvester.motion
+from harvester.config import ArmConfig, MotionConfig
+from harvester.motion.scara import ScaraKinematics, UnreachableError
+from harvester.motion.trajectory import (
+    JointTrajectory,
+    MotionLimits,
+    TrajectoryPlanner,
+    plan_trajectory,
+    point_segment_distance,
+)
+
+KIN = ScaraKinematics.from_config(ArmConfig())
+MOTION = MotionConfig()
+LIMITS = MotionLimits.from_config(MOTION)
+PLANNER = TrajectoryPlanner.from_config(MOTION, KIN)
+TOL = 1.01  # sampled limits may exceed by at most 1 %
+
+
+def assert_within_limits_at_1khz(traj: JointTrajectory, limits: MotionLimits = LIMITS) -> None:
+    """Independent check: sample at 1 kHz, jerk by finite differences of the acceleration."""
+    dt = 1e-3
+    t = np.arange(0.0, traj.duration, dt)
+    smp = traj.sample(t)
+    assert np.all(np.abs(smp.velocity) <= TOL * limits.joint_velocity)
+    assert np.all(np.abs(smp.acceleration) <= TOL * limits.joint_acceleration)
+    jerk = np.diff(smp.acceleration, axis=0) / dt
+    assert np.all(np.abs(jerk) <= TOL * limits.joint_jerk)
+    cart_v = np.linalg.norm(smp.cartesian_velocity, axis=1)
+    cart_a = np.linalg.norm(smp.cartesian_acceleration, axis=1)
+    cart_j = np.linalg.norm(np.diff(smp.cartesian_acceleration, axis=0) / dt, axis=1)
+    assert np.all(cart_v <= TOL * limits.cartesian_velocity)
+    assert np.all(cart_a <= TOL * limits.cartesian_acceleration)
+    assert np.all(cart_j <= TOL * limits.cartesian_jerk)
+    assert np.all(KIN.within_limits_many(smp.position))
+    # the samples are consistent: velocity integrates to position, acceleration to velocity
+    mid_v = 0.5 * (smp.velocity[1:] + smp.velocity[:-1])
+    np.testing.assert_allclose(np.diff(smp.position, axis=0) / dt, mid_v, atol=2e-4)
+    mid_a = 0.5 * (smp.acceleration[1:] + smp.acceleration[:-1])
+    np.testing.assert_allclose(np.diff(smp.velocity, axis=0) / dt, mid_a, atol=3e-2)
+
+
+def segment_deviation(traj: JointTrajectory, waypoints: np.ndarray, rate: float = 1000.0) -> float:
+    """Worst distance from the segment each sample belongs to (by waypoint passing times)."""
+    smp = traj.sample_at_rate(rate)
+    seg = np.clip(np.searchsorted(traj.waypoint_times, smp.time, side="right") - 1, 0,
+                  len(waypoints) - 2)
+    return float(np.max(point_segment_distance(smp.point, waypoints[seg], waypoints[seg + 1])))
+
+
+# --------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def pick() -> tuple[np.ndarray, JointTrajectory]:
+    w = pick_path()
+    return w, PLANNER.plan(w)
+
+
+def test_pick_path_is_straight_and_passes_every_waypoint(pick) -> None:
+    w, traj = pick
+    assert len(w) >= 25
+    chk = traj.check(1000.0)
+    assert chk.max_path_deviation <= 1e-4
+    assert segment_deviation(traj, w) <= 1e-4
+    assert chk.max_waypoint_error <= 5e-5
+    np.testing.assert_allclose(traj.sample(traj.waypoint_times).point, w, atol=5e-5)
+    assert np.all(np.diff(traj.waypoint_times) >= 0)
+    assert chk.ok()
+
+
+def test_pick_path_within_limits_at_1khz(pick) -> None:
+    _, traj = pick
+    assert_within_limits_at_1khz(traj)
+    chk = traj.check(1000.0)
+    assert chk.max_usage <= TOL
+    assert chk.within_joint_limits
+
+
+def test_starts_and_ends_at_rest(pick) -> None:
+    w, traj = pick
+    smp = traj.sample(np.array([0.0, traj.duration]))
+    np.testing.assert_allclose(smp.point, w[[0, -1]], atol=1e-12)
+    np.testing.assert_allclose(smp.velocity, 0.0, atol=1e-12)
+    np.testing.assert_allclose(smp.acceleration, 0.0, atol=1e-12)
+    np.testing.assert_allclose(traj.start_position, KIN.ik(w[0]), atol=1e-12)
+    np.testing.assert_allclose(traj.end_position, KIN.ik(w[-1]), atol=1e-9)
+    # sampling outside [0, duration] clamps
+    np.testing.assert_allclose(traj.sample(np.array([-1.0])).point[0], w[0])
+
+
+def test_stops_at_every_corner_by_default(pick) -> None:
+    _, traj = pick
+    corner_times = traj.waypoint_times[4:-1]  # after the collinear approach
+    speed = np.linalg.norm(traj.sample(corner_times).cartesian_velocity, axis=1)
+    assert np.all(speed < 1e-9)
+
+
+def test_collinear_waypoints_are_passed_without_stopping(pick) -> None:
+    w, traj = pick
+    # waypoints 1 and 2 lie on the straight approach: passed exactly, but moving
+    smp = traj.sample(traj.waypoint_times[1:3])
+    np.testing.assert_allclose(smp.point, w[1:3], atol=1e-9)
+    assert np.all(np.linalg.norm(smp.cartesian_velocity, axis=1) > 0.01)
+    assert traj.n_segments == len(w) - 1 - 2
+
+
+def test_sampling_at_the_control_rate(pick) -> None:
+    _, traj = pick
+    smp = traj.sample_at_rate(250.0)
+    assert smp.time[0] == 0.0 and smp.time[-1] == pytest.approx(traj.duration)
+    np.testing.assert_allclose(np.diff(smp.time)[:-1], 1 / 250.0)
+    assert smp.position.shape == smp.velocity.shape == smp.acceleration.shape == smp.point.shape
+    np.testing.assert_allclose(KIN.fk_many(smp.position), smp.point, atol=1e-12)
+    with pytest.raises(ValueError, match="rate_hz"):
+        traj.sample_at_rate(0.0)
+
+
+@st.composite
+def short_paths(draw: st.DrawFn) -> np.ndarray:
+    n = draw(st.integers(2, 6))
+    pts = []
+    for _ in range(n):
+        pts.append(
+            [
+                draw(st.floats(-0.10, 0.20)),
+                draw(st.floats(0.25, 0.45)),
+                draw(st.floats(0.05, 0.40)),
+            ]
+        )
+    return np.array(pts)
+
+
+@settings(max_examples=25, deadline=None)
+@given(short_paths(), st.sampled_from(["left", "right"]))
+def test_random_paths_are_straight_and_within_limits(w: np.ndarray, elbow: str) -> None:
+    try:
+        traj = PLANNER.plan(w, elbow)  # type: ignore[arg-type]
+    except UnreachableError:
+        assume(False)
+        return
+    chk = traj.check(1000.0)
+    assert chk.max_path_deviation <= 1e-4
+    assert chk.max_waypoint_error <= 5e-5
+    assert segment_deviation(traj, w) <= 1e-4
+    assert_within_limits_at_1khz(traj)
+
+
+def test_blending_rounds_corners_within_tolerance_and_saves_time(pick) -> None:
+    w, stop = pick
+    tol = 0.001
+    planner = TrajectoryPlanner.from_config(MotionConfig(blend_tolerance=tol), KIN)
+    traj = planner.plan(w)
+    chk = traj.check(1000.0)
+    assert chk.max_waypoint_error <= tol + 1e-6
+    assert chk.max_path_deviation <= tol + 1e-6
+    assert traj.duration < 0.95 * stop.duration
+    assert_within_limits_at_1khz(traj)
+    smp = traj.sample(np.array([0.0, traj.duration]))
+    np.testing.assert_allclose(smp.velocity, 0.0, atol=1e-12)
+
+
+def test_cartesian_limits_are_respected() -> None:
+    motion = MotionConfig(
+        max_cartesian_velocity=0.05, max_cartesian_acceleration=0.3, max_cartesian_jerk=3.0
+    )
+    limits = MotionLimits.from_config(motion)
+    traj = plan_trajectory(np.array([[0.0, 0.35, 0.1], [0.1, 0.42, 0.2]]), KIN, motion)
+    chk = traj.check(1000.0)
+    assert chk.cartesian_velocity_usage == pytest.approx(motion.limit_margin, rel=1e-6)
+    assert_within_limits_at_1khz(traj, limits)
+
+
+def test_near_the_singularity_slows_down_but_stays_within_limits() -> None:
+    # along the outer edge of the workspace the joints must move fast for a slow tool
+    w = np.array([[0.535, -0.05, 0.2], [0.535, 0.08, 0.2]])
+    traj = PLANNER.plan(w)
+    chk = traj.check(1000.0)
+    assert chk.max_path_deviation <= 1e-4
+    assert_within_limits_at_1khz(traj)
+    # the joints, not the tool speed, limit this motion
+    assert chk.cartesian_velocity_usage < 0.9
+    assert max(chk.joint_velocity_usage.max(), chk.joint_acceleration_usage.max(),
+               chk.joint_jerk_usage.max()) > 0.95
+
+
+def test_degenerate_paths() -> None:
+    p = np.array([0.05, 0.4, 0.3])
+    one = PLANNER.plan(p[None, :])
+    assert one.duration == 0.0
+    np.testing.assert_allclose(one.sample(np.array([0.0, 1.0])).point, [p, p])
+    assert one.check().max_waypoint_error == 0.0
+    q = p + np.array([0.01, 0.0, 0.0])
+    dup = PLANNER.plan(np.array([p, p, q, q]))
+    assert dup.n_segments == 1
+    assert dup.check().max_waypoint_error < 1e-12
+
+
+def test_bad_input_is_named() -> None:
+    with pytest.raises(ValueError, match=r"shape \(K, 3\)"):
+        PLANNER.plan(np.zeros((3, 2)))
+    with pytest.raises(ValueError, match="waypoint 1 is not finite"):
+        PLANNER.plan(np.array([[0.05, 0.4, 0.3], [np.nan, 0.4, 0.3]]))
+    with pytest.raises(UnreachableError, match="waypoint 1: point") as e:
+        PLANNER.plan(np.array([[0.05, 0.4, 0.3], [0.05, 0.4, 0.6]]))
+    assert e.value.reason == "stroke"
+    # both ends reachable, but the line passes through the hole around joint 1
+    with pytest.raises(UnreachableError, match="segment 0") as e:
+        PLANNER.plan(np.array([[0.25, 0.05, 0.2], [-0.25, 0.05, 0.2]]))
+    assert e.value.reason in ("joint_limit", "annulus", "singularity")
+    with pytest.raises(ValueError, match="blend_tolerance"):
+        TrajectoryPlanner(KIN, LIMITS, blend_tolerance=0.5)
+
+
+# --------------------------------------------------------------------------------------
+# ruckig is never asked for intermediate positions (the community version would call its
+# web service for them)
+# --------------------------------------------------------------------------------------
+
+
+def test_motion_code_never_sets_intermediate_positions() -> None:
+    root = Path(harvester.motion.__file__).parent
+    for path in root.glob("*.py"):
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Attribute) and node.attr == "intermediate_positions":
+                pytest.fail(f"{path.name}:{node.lineno} touches intermediate_positions")
+
+
+def test_ruckig_calls_use_no_waypoints_and_print_nothing(monkeypatch, capfd) -> None:
+    calls = {"calculate": 0}
+
+    class SpyRuckig(ruckig.Ruckig):
+        def calculate(self, inp, traj):  # type: ignore[no-untyped-def]
+            calls["calculate"] += 1
+            assert len(inp.intermediate_positions) == 0
+            return super().calculate(inp, traj)
+
+    monkeypatch.setattr(ruckig, "Ruckig", SpyRuckig)
+    capfd.readouterr()
+    traj = TrajectoryPlanner.from_config(MotionConfig(blend_tolerance=0.001), KIN).plan(
+        pick_path()
+    )
+    assert traj.duration > 0
+    assert calls["calculate"] >= traj.n_segments
+    out, err = capfd.readouterr()
+    assert out == "" and err == ""
