@@ -1,0 +1,223 @@
+"""The simulated SCARA-like arm (a :class:`harvester.hardware.Arm`).
+
+Time model: the arm owns no clock. Each :meth:`SimArm.send_setpoint` advances the whole
+simulation (physics, servos, gripper) by one control period ``1 / MotionConfig.
+control_rate_hz`` through the robot's ``advance`` callback; blocking calls (``home``,
+``stop``) advance it until they are done. Reads poll the robot (see
+:class:`~sim_drivers.robot.SimRobot`).
+
+Servo model: each joint follows the latest setpoint with a first-order lag
+(:class:`~sim_drivers.params.ServoParams`). A setpoint outside the joint limits, or whose
+velocity or acceleration (given, or implied by the step from the previous setpoint) exceeds
+the configured limits, faults the drive as real drives do: the arm holds where it is,
+``read_state().fault`` names the limit, and this and every later ``send_setpoint`` raises
+``DeviceFault`` until ``enable()`` is called again.
+
+The gripper body follows the tool pose ``fk(q)`` (the tool point is the top of the open
+fingers, its yaw ``q1 + q2``) every physics step.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+from harvester.config import ArmConfig, MotionConfig
+from harvester.hardware import DeviceFault, EmergencyStop, HardwareError, JointState
+from sim_drivers.faults import FaultPlan
+from sim_drivers.params import ServoParams
+
+Fk = Callable[[np.ndarray], np.ndarray]
+
+
+def scara_fk(config: ArmConfig) -> Fk:
+    """Closed-form forward kinematics: ``q -> (x, y, z)`` tool point [m] (DESIGN.md sec. 3);
+    a stand-in until ``harvester.motion.scara.ScaraKinematics`` is used."""
+    l1, l2 = config.l1, config.l2
+
+    def fk(q: np.ndarray) -> np.ndarray:
+        a, b = float(q[0]), float(q[0] + q[1])
+        return np.array([l1 * math.cos(a) + l2 * math.cos(b),
+                         l1 * math.sin(a) + l2 * math.sin(b), float(q[2])])
+
+    return fk
+
+
+class SimArm:
+    """A simulated arm; build it through :class:`~sim_drivers.robot.SimRobot`."""
+
+    def __init__(
+        self,
+        arm: ArmConfig,
+        motion: MotionConfig,
+        servo: ServoParams,
+        advance: Callable[[float], None],
+        clock: Callable[[], float],
+        faults: FaultPlan,
+        fk: Fk | None = None,
+        on_read: Callable[[], None] | None = None,
+    ) -> None:
+        self.config = arm
+        self.motion = motion
+        self.servo = servo
+        self.fk = fk or scara_fk(arm)
+        self._advance = advance
+        self._clock = clock
+        self._on_read = on_read
+        self.faults = faults
+        self.period = 1.0 / motion.control_rate_hz
+        self.q = np.array(arm.home, dtype=float)
+        self.qd = np.zeros(3)
+        self.q_cmd = self.q.copy()
+        self.v_cmd = np.zeros(3)
+        self.enabled = False
+        self.homed = False
+        self.fault: str | None = None
+        self.estop = False
+        self.lo = np.array(arm.joint_min)
+        self.hi = np.array(arm.joint_max)
+        self.vmax = np.array(motion.max_joint_velocity)
+        self.amax = np.array(motion.max_joint_acceleration)
+
+    # ----- Arm protocol ---------------------------------------------------------------
+
+    def enable(self) -> None:
+        """Power the drives; clears a drive fault (not an engaged emergency stop)."""
+        if self.estop:
+            raise EmergencyStop("arm: emergency stop engaged")
+        self.fault = None
+        self.q_cmd = self.q.copy()
+        self.v_cmd = np.zeros(3)
+        self.enabled = True
+
+    def disable(self) -> None:
+        self.enabled = False
+        self.v_cmd = np.zeros(3)
+
+    def home(self) -> None:
+        """Move to the home position at a fifth of the velocity limits; blocks."""
+        self._check_ready(need_home=False)
+        target = np.array(self.config.home, dtype=float)
+        start = self.q_cmd.copy()
+        dist = np.abs(target - start)
+        duration = max(float(np.max(dist / (0.2 * self.vmax))), self.period)
+        n = math.ceil(duration / self.period)
+        for k in range(1, n + 1):
+            s = 0.5 - 0.5 * math.cos(math.pi * k / n)  # smooth start and stop
+            self.q_cmd = start + s * (target - start)
+            self._advance(self.period)
+        self.v_cmd = np.zeros(3)
+        self._advance(10 * self.servo.time_constant)
+        self.homed = True
+
+    def read_state(self) -> JointState:
+        if self._on_read is not None:
+            self._on_read()
+        self._poll_fault()
+        return JointState(
+            position=self.q.copy(), velocity=self.qd.copy(), timestamp=self._clock(),
+            enabled=self.enabled, homed=self.homed, fault=self.fault, estop=self.estop,
+        )
+
+    def send_setpoint(
+        self, position: np.ndarray, velocity: np.ndarray, acceleration: np.ndarray
+    ) -> None:
+        """Accept one setpoint and advance the simulation by one control period."""
+        self._check_ready(need_home=True)
+        p = np.asarray(position, dtype=float).reshape(3)
+        v = np.asarray(velocity, dtype=float).reshape(3)
+        a = np.asarray(acceleration, dtype=float).reshape(3)
+        reason = self._limit_violation(p, v, a)
+        if reason is not None:
+            self._trip(reason)
+        self.q_cmd = p
+        self.v_cmd = v
+        self._advance(self.period)
+
+    def stop(self) -> None:
+        """Decelerate the commanded motion to rest at a fraction of the acceleration
+        limits, then hold; blocks until the servos are at rest."""
+        if not self.enabled or self.fault is not None:
+            return
+        a = self.servo.stop_deceleration_fraction * self.amax
+        v = self.v_cmd.copy()
+        while np.any(np.abs(v) > 1e-9):
+            dv = np.clip(-v, -a * self.period, a * self.period)
+            v = v + dv
+            self.q_cmd = np.clip(self.q_cmd + v * self.period, self.lo, self.hi)
+            self._advance(self.period)
+        self.v_cmd = np.zeros(3)
+        self._advance(10 * self.servo.time_constant)
+
+    # ----- extras (simulation only) ---------------------------------------------------
+
+    def press_estop(self) -> None:
+        """Engage the emergency stop: the drives hold and refuse setpoints."""
+        self.estop = True
+        self.enabled = False
+        self.q_cmd = self.q.copy()
+
+    def release_estop(self) -> None:
+        self.estop = False
+
+    @property
+    def tool_position(self) -> np.ndarray:
+        """The true tool point [m] (arm frame)."""
+        return self.fk(self.q)
+
+    def update(self, dt: float) -> None:
+        """Advance the servos by ``dt`` seconds (called by the robot every physics step)."""
+        self._poll_fault()
+        if not self.enabled:
+            self.qd = np.zeros(3)
+            return
+        alpha = 1.0 - math.exp(-dt / self.servo.time_constant)
+        new = self.q + alpha * (self.q_cmd - self.q)
+        self.qd = (new - self.q) / dt
+        self.q = new
+
+    # ----- internals ------------------------------------------------------------------
+
+    def _poll_fault(self) -> None:
+        reason = self.faults.arm_fault_now(self._clock())
+        if reason is not None:
+            self.fault = reason
+            self.enabled = False
+            self.q_cmd = self.q.copy()
+
+    def _check_ready(self, need_home: bool) -> None:
+        self._poll_fault()
+        if self.estop:
+            raise EmergencyStop("arm: emergency stop engaged")
+        if self.fault is not None:
+            raise DeviceFault(f"arm: drive fault '{self.fault}' (enable() to reset)")
+        if not self.enabled:
+            raise HardwareError("arm: drives are not enabled")
+        if need_home and not self.homed:
+            raise HardwareError("arm: not homed")
+
+    def _limit_violation(self, p: np.ndarray, v: np.ndarray, a: np.ndarray) -> str | None:
+        tol = self.servo.limit_tolerance
+        ptol = self.servo.position_tolerance
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v)) and np.all(np.isfinite(a))):
+            return "non_finite_setpoint"
+        for i in range(3):
+            if p[i] < self.lo[i] - ptol or p[i] > self.hi[i] + ptol:
+                return f"joint_limit_q{i + 1}"
+            if abs(v[i]) > self.vmax[i] * (1 + tol):
+                return f"velocity_limit_q{i + 1}"
+            if abs(a[i]) > self.amax[i] * (1 + tol):
+                return f"acceleration_limit_q{i + 1}"
+            implied = abs(p[i] - self.q_cmd[i]) / self.period
+            if implied > self.vmax[i] * (1 + tol) * 1.5:
+                return f"setpoint_jump_q{i + 1}"
+        return None
+
+    def _trip(self, reason: str) -> None:
+        self.fault = reason
+        self.enabled = False
+        self.q_cmd = self.q.copy()
+        self.v_cmd = np.zeros(3)
+        raise DeviceFault(f"arm: drive fault '{reason}'")

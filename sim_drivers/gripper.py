@@ -1,0 +1,217 @@
+"""The simulated gripper (a :class:`harvester.hardware.Gripper`).
+
+* Fingers: ``open``/``close`` start a sweep of every finger at ``1 / open_time_s`` (or
+  ``close_time_s``) of the full range per second of simulated time. A closing finger
+  whose contact force reaches the motor's stall force
+  (:attr:`~sim_drivers.params.GripperGeometry.stall_force`) stops there: an obstacle in
+  its way (e.g. a second berry captured with the target) leaves the fingers not fully
+  closed, which ``finger_opening`` reports (the mean of the three fingers). A finger
+  also stops when it would sink more than ``stall_penetration`` into an object (the
+  kinematic finger stands in for a rigid one).
+* Cutter: ``cut`` runs for ``cut_time_s``; then every chain segment that crosses the
+  cutter slot (a disc of ``slot_radius`` around the gripper axis just under the closed
+  fingertips) is cut: its berry (or, for a truss stem, every berry below) is detached.
+* IR: three reflective distance sensors on the cup wall at 120 degrees look at the axis;
+  a reading is ``1 - gap / ir_range`` (clipped to ``[0, 1]``, plus noise) where ``gap`` is
+  the distance to the nearest berry or flower surface at the sensor's height, from the
+  objects' true poses. ``berry_present`` needs two sensors above ``ir_present_level``;
+  ``berry_offset`` is the centre of the circle through the three surface points (what
+  the firmware would compute), zeros when no berry.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+from harvester.config import GripperConfig
+from harvester.hardware import CutterState, GripperReading
+from sim_drivers.faults import FaultPlan
+from sim_drivers.params import GripperGeometry
+from sim_drivers.physics import World
+
+
+class SimGripper:
+    """A simulated gripper driving the fingers of the gripper body in a :class:`World`."""
+
+    def __init__(
+        self,
+        world: World,
+        config: GripperConfig,
+        geometry: GripperGeometry,
+        clock: Callable[[], float],
+        faults: FaultPlan,
+        seed: int = 0,
+        on_read: Callable[[], None] | None = None,
+    ) -> None:
+        self.world = world
+        self.config = config
+        self.geometry = geometry
+        self._clock = clock
+        self._on_read = on_read
+        self.faults = faults
+        self._rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x6219]))
+        self.opening = np.ones(geometry.finger_count)  # 1 open, 0 closed
+        self.target = 1.0
+        self._delay = 0.0
+        self.cutter = CutterState.IDLE
+        self._cut_left = 0.0
+        self.cut_log: list[tuple[float, tuple[int, ...]]] = []  # (time, berry ids) per cut
+        self.blocked = np.zeros(geometry.finger_count, dtype=bool)
+
+    # ----- Gripper protocol -----------------------------------------------------------
+
+    def open(self) -> None:
+        self.target = 1.0
+        self._delay = self.faults.gripper_delay
+        self.blocked[:] = False
+
+    def close(self) -> None:
+        self.target = 0.0
+        self._delay = self.faults.gripper_delay
+        self.blocked[:] = False
+
+    def cut(self) -> None:
+        if self.cutter is CutterState.CUTTING:
+            return
+        self.cutter = CutterState.CUTTING
+        self._cut_left = self.config.cut_time_s + self.faults.gripper_delay
+
+    def read(self) -> GripperReading:
+        if self._on_read is not None:
+            self._on_read()
+        ir = self.faults.apply_ir(self.ir_readings())
+        present, offset = self._estimate(ir)
+        return GripperReading(
+            ir=ir, berry_present=present, berry_offset=offset,
+            finger_opening=float(np.mean(self.opening)), cutter=self.cutter,
+            timestamp=self._clock(), fault=self.faults.gripper_fault,
+        )
+
+    # ----- simulation -----------------------------------------------------------------
+
+    def update(self, dt: float) -> None:
+        """Advance fingers and cutter by ``dt`` seconds (called every physics step)."""
+        if self._delay > 0:
+            self._delay -= dt
+        else:
+            self._move_fingers(dt)
+        if self.cutter is CutterState.CUTTING:
+            self._cut_left -= dt
+            if self._cut_left <= 0:
+                self._finish_cut()
+        # the robot places the gripper body (tool pose and these finger angles) next
+
+    def _move_fingers(self, dt: float) -> None:
+        if self.target > 0.5:
+            self.opening = np.minimum(1.0, self.opening + dt / self.config.open_time_s)
+            return
+        force = self.world.finger_force
+        depth = self.world.finger_penetration
+        for k in range(len(self.opening)):
+            if force[k] >= self.geometry.stall_force or depth[k] > self.geometry.stall_penetration:
+                self.blocked[k] = True
+            if not self.blocked[k]:
+                self.opening[k] = max(0.0, self.opening[k] - dt / self.config.close_time_s)
+
+    def cutter_centre(self) -> np.ndarray:
+        """Centre of the cutter slot [m] (arm frame)."""
+        g = self.geometry
+        pivot_z = self.world.tool_pos[2] - g.pivot_below_tool
+        z = pivot_z + g.tip_offset(0.0)[1] - g.cutter_below_tip
+        return np.array([self.world.tool_pos[0], self.world.tool_pos[1], z])
+
+    def _finish_cut(self) -> None:
+        if self.faults.cutter_jam:
+            self.faults.cutter_jam = False
+            self.cutter = CutterState.JAMMED
+            return
+        segs = self.world.segments_through_disc(self.cutter_centre(), self.geometry.slot_radius)
+        ids = sorted({bid for s in segs for bid in s.cuts})
+        new = self.world.detach(set(ids))
+        self.cut_log.append((self._clock(), tuple(sorted(new))))
+        self.cutter = CutterState.DONE
+
+    # ----- IR -------------------------------------------------------------------------
+
+    def sensor_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """(positions (3, 3), unit look directions (3, 3)) of the IR sensors [m]."""
+        g = self.geometry
+        tool, yaw = self.world.tool_pos, self.world.tool_yaw
+        az = yaw + math.pi / g.finger_count + 2 * math.pi * np.arange(3) / 3
+        radial = np.column_stack([np.cos(az), np.sin(az), np.zeros(3)])
+        wall = g.pivot_radius - g.finger_radius
+        pos = tool + wall * radial + np.array([0.0, 0.0, -g.ir_height])
+        return pos, -radial
+
+    def ir_readings(self) -> np.ndarray:
+        """True readings (no noise or faults) from the objects' poses."""
+        g = self.geometry
+        gaps, _ = self._gaps()
+        ir = np.clip(1.0 - gaps / g.ir_range, 0.0, 1.0)
+        if g.ir_noise > 0:
+            ir = np.clip(ir + self._rng.normal(0.0, g.ir_noise, ir.shape), 0.0, 1.0)
+        return ir
+
+    def _gaps(self) -> tuple[np.ndarray, np.ndarray]:
+        """Distance [m] from each sensor to the first object surface along its beam, and
+        the hit points (inf / nan where nothing within twice the cup radius)."""
+        pos, look = self.sensor_poses()
+        w = self.world
+        gaps = np.full(3, np.inf)
+        limit = 2 * self.geometry.pivot_radius
+        z = pos[0, 2]
+        for b in w.scene.berries:
+            if b.id in w.retired:
+                continue
+            c = w.berry_position(b.id)
+            half = b.length / 2
+            a = b.diameter / 2 if not b.is_flower else b.diameter * 0.3
+            dz = z - c[2]
+            if abs(dz) >= half:
+                continue
+            rs = a * math.sqrt(1.0 - (dz / half) ** 2)
+            rel = c[:2] - pos[:, :2]  # (3, 2)
+            along = np.einsum("ij,ij->i", rel, look[:, :2])
+            perp2 = np.einsum("ij,ij->i", rel, rel) - along**2
+            ok = (perp2 < rs * rs) & (along > 0)
+            hit = along - np.sqrt(np.maximum(rs * rs - perp2, 0.0))
+            hit = np.where(ok & (hit >= 0) & (hit < limit), hit, np.inf)
+            gaps = np.minimum(gaps, hit)
+        points = pos + look * np.where(np.isfinite(gaps), gaps, np.nan)[:, None]
+        return gaps, points
+
+    def _estimate(self, ir: np.ndarray) -> tuple[bool, np.ndarray]:
+        """Firmware-like estimate of presence and lateral offset from the readings."""
+        g = self.geometry
+        seen = ir > g.ir_present_level
+        if np.count_nonzero(seen) < 2:
+            return False, np.zeros(2)
+        pos, look = self.sensor_poses()
+        gaps = (1.0 - ir) * g.ir_range
+        pts = pos[:, :2] + look[:, :2] * gaps[:, None]
+        axis = self.world.tool_pos[:2]
+        if np.all(seen):
+            centre = _circumcentre(pts)
+            if centre is not None and np.linalg.norm(centre - axis) < g.pivot_radius:
+                return True, centre - axis
+        # two sensors: the berry is on their side, weighted by how strongly they see it
+        wts = np.where(seen, ir, 0.0)
+        direction = -(look[:, :2] * wts[:, None]).sum(axis=0)
+        shift = g.pivot_radius * 0.3 * (wts.sum() / 3.0)
+        n = np.linalg.norm(direction)
+        return True, (direction / n * shift) if n > 1e-9 else np.zeros(2)
+
+
+def _circumcentre(p: np.ndarray) -> np.ndarray | None:
+    """Centre of the circle through three 2-D points (``None`` if collinear)."""
+    (ax, ay), (bx, by), (cx, cy) = p
+    d = 2 * (ax * (by - cy) + bx * (cy - ay) + cx * (ay - by))
+    if abs(d) < 1e-12:
+        return None
+    a2, b2, c2 = ax * ax + ay * ay, bx * bx + by * by, cx * cx + cy * cy
+    ux = (a2 * (by - cy) + b2 * (cy - ay) + c2 * (ay - by)) / d
+    uy = (a2 * (cx - bx) + b2 * (ax - cx) + c2 * (bx - ax)) / d
+    return np.array([ux, uy])

@@ -1,0 +1,586 @@
+"""MuJoCo physics of a scene: hanging trusses, berries, leaves and the gripper.
+
+The model is generated in code from a :class:`~sim_drivers.scene.Scene`:
+
+* every truss stem and peduncle is a chain of capsule segments, each on two hinges (about
+  ``x`` and ``y``) with bending stiffness ``E I / L`` and damping
+  (:class:`~sim_drivers.params.PhysicsParams`); the spring rest pose is the scene's natural
+  geometry, so gravity makes the plant sag to its rest pose while :class:`World` settles it;
+* a berry (or flower) is a capsule with the berry's mass, rigid on the end of its
+  peduncle (the last peduncle hinges are its calyx joint). A cut hands the berry over to
+  one of a few parked free bodies (same shape, mass, pose and velocity) and removes the
+  attached one from collisions and from the chain's load, so the berry falls and the
+  stump springs back (welds for every berry would cost most of the solver time);
+* a leaf is a thin box on a springy petiole hinged at the plant crown;
+* the table and the irrigation tubes are static;
+* the gripper is kinematically driven (mocap bodies): a palm with its housing and three
+  fingers of two capsules each, placed every step from the arm's tool pose and the finger
+  angle.
+
+Collision groups keep the model small and robust: berries touch berries, leaves, the
+table and the gripper; chain segments and leaves touch only the gripper (so a finger can
+push a peduncle, but tangled chains never jam).
+
+Every step, the contact force between the gripper and each berry is logged
+(:class:`ContactLog`), and the per-finger contact force is kept for the finger stall model.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from sim_drivers.params import GripperGeometry, SimParams
+from sim_drivers.scene import Berry, Scene
+
+BIT_BERRY = 1
+BIT_GRIPPER = 2
+BIT_LEAF = 4
+BIT_SEGMENT = 8
+BIT_STATIC = 16
+
+
+def _fmt(v: np.ndarray | tuple[float, ...] | list[float]) -> str:
+    return " ".join(f"{float(x):.6g}" for x in v)
+
+
+def quat_from_z_to(direction: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) rotating ``-z`` onto ``direction``."""
+    d = np.asarray(direction, dtype=float)
+    d = d / np.linalg.norm(d)
+    a = np.array([0.0, 0.0, -1.0])
+    c = float(np.dot(a, d))
+    if c < -0.999999:  # opposite: rotate pi about x
+        return np.array([0.0, 1.0, 0.0, 0.0])
+    axis = np.cross(a, d)
+    q = np.array([1.0 + c, axis[0], axis[1], axis[2]])
+    return q / np.linalg.norm(q)
+
+
+def quat_yaw_pitch(yaw: float, pitch: float) -> np.ndarray:
+    """Quaternion of a rotation ``yaw`` about ``z`` after ``pitch`` about ``y``."""
+    qz = np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
+    qy = np.array([math.cos(pitch / 2), 0.0, math.sin(pitch / 2), 0.0])
+    out = np.zeros(4)
+    mujoco.mju_mulQuat(out, qz, qy)
+    return out
+
+
+@dataclass
+class HitRecord:
+    """Gripper contact on one berry: peak normal force [N], impulse [N s], first and last
+    contact times [s], and how many separate contact episodes."""
+
+    peak_force: float = 0.0
+    impulse: float = 0.0
+    first_time: float = math.inf
+    last_time: float = -math.inf
+    episodes: int = 0
+    _in_contact: bool = False
+
+
+@dataclass
+class ContactLog:
+    """Per-berry gripper contact history, keyed by berry id."""
+
+    hits: dict[int, HitRecord] = field(default_factory=dict)
+
+    def record(self, berry_id: int, force: float, t: float, dt: float) -> None:
+        rec = self.hits.setdefault(berry_id, HitRecord())
+        rec.peak_force = max(rec.peak_force, force)
+        rec.impulse += force * dt
+        rec.first_time = min(rec.first_time, t)
+        if not rec._in_contact:
+            rec.episodes += 1
+        rec._in_contact = True
+        rec.last_time = t
+
+    def end_step(self, touched: set[int]) -> None:
+        for bid, rec in self.hits.items():
+            if bid not in touched:
+                rec._in_contact = False
+
+
+@dataclass(frozen=True)
+class Segment:
+    """A chain segment of a truss stem or a peduncle, for the cutter and the renderer.
+
+    ``body`` is the MuJoCo body; the segment runs from the body origin to ``tip`` (local,
+    metres). ``cuts`` are the berry ids that drop when this segment is cut.
+    """
+
+    body: int
+    tip: np.ndarray
+    radius: float
+    object_id: int
+    cuts: tuple[int, ...]
+
+
+class World:
+    """The physics of one scene (MuJoCo model + data) with the gripper in it."""
+
+    def __init__(self, scene: Scene, params: SimParams | None = None, settle: bool = True):
+        self.scene = scene
+        self.params = params or SimParams()
+        self.segments: list[Segment] = []
+        self._pending: list[tuple[str, np.ndarray, float, int, tuple[int, ...]]] = []
+        xml = self._build_xml()
+        self.model = mujoco.MjModel.from_xml_string(xml)
+        self.data = mujoco.MjData(self.model)
+        self._index()
+        self.contacts = ContactLog()
+        self.finger_force = np.zeros(self.params.gripper.finger_count)  # N, last step
+        self.finger_penetration = np.zeros(self.params.gripper.finger_count)  # m, last step
+        self.tool_pos = np.array([0.0, 0.0, -0.5])
+        self.tool_yaw = 0.0
+        g = self.params.gripper
+        self.finger_angle = np.full(g.finger_count, g.open_angle)
+        self.cut_ids: set[int] = set()
+        self.retired: set[int] = set()  # cut berries whose free body was reused
+        self.set_gripper(self.tool_pos, 0.0, self.finger_angle)
+        mujoco.mj_forward(self.model, self.data)
+        if settle:
+            self.settle()
+
+    # ----- model building -------------------------------------------------------------
+
+    def _build_xml(self) -> str:
+        p = self.params.physics
+        s = self.scene
+        world: list[str] = []
+        world.extend(self._static_xml())
+        world.extend(self._gripper_xml())
+        berries_by_point: dict[tuple[int, int], list[Berry]] = {}
+        for b in s.berries:
+            berries_by_point.setdefault((b.truss, b.truss_point), []).append(b)
+        for t in s.trusses:
+            world.append(self._truss_xml(t, berries_by_point))
+        for k in range(self.params.physics.loose_pool):
+            world.append(self._loose_xml(k))
+        for lf in s.leaves:
+            world.append(self._leaf_xml(lf))
+        return (
+            "<mujoco>"
+            f'<option timestep="{p.timestep}" gravity="0 0 {-p.gravity}" '
+            'integrator="implicitfast" cone="pyramidal"/>'
+            '<size memory="16M"/>'
+            "<worldbody>" + "".join(world) + "</worldbody>"
+            "</mujoco>"
+        )
+
+    def _static_xml(self) -> list[str]:
+        b = self.scene.bench
+        ca = BIT_BERRY | BIT_LEAF
+        face_half_h = (b.table_top_z - b.table_bottom_z) / 2
+        out = [
+            f'<geom name="table_face" type="box" size="{b.table_half_width} 0.01 {face_half_h}" '
+            f'pos="0 {b.table_face_y + 0.01} {b.table_bottom_z + face_half_h}" '
+            f'contype="{BIT_STATIC}" conaffinity="{ca}"/>',
+            f'<geom name="table_top" type="box" '
+            f'size="{b.table_half_width} {b.table_depth / 2} 0.01" '
+            f'pos="0 {b.table_face_y + b.table_depth / 2} {b.table_top_z - 0.01}" '
+            f'contype="{BIT_STATIC}" conaffinity="{ca}"/>',
+        ]
+        for i, (y, z) in enumerate(b.tube_positions):
+            out.append(
+                f'<geom name="tube{i}" type="capsule" size="{b.tube_radius}" '
+                f'fromto="{-b.table_half_width} {y} {z} {b.table_half_width} {y} {z}" '
+                f'contype="{BIT_STATIC}" conaffinity="{ca}"/>'
+            )
+        return out
+
+    def _gripper_xml(self) -> list[str]:
+        g = self.params.gripper
+        mu = self.params.physics.friction_gripper
+        # stiff contacts (time constant two steps): a berry cannot sink into a finger
+        common = (f'contype="{BIT_GRIPPER}" conaffinity="0" friction="{mu} 0.005 0.0001" '
+                  f'solref="{2 * self.params.physics.timestep} 1"')
+        out = [
+            '<body name="gripper" mocap="true">'
+            f'<geom name="palm" type="cylinder" size="{g.pivot_radius + g.finger_radius} '
+            f'{g.palm_thickness / 2}" pos="0 0 {-g.palm_thickness / 2}" {common}/>'
+            f'<geom name="housing" type="cylinder" '
+            f'size="{g.housing_radius} {g.housing_length / 2}" '
+            f'pos="0 0 {-g.palm_thickness - g.housing_length / 2}" {common}/>'
+            "</body>"
+        ]
+        for k in range(g.finger_count):
+            plates = "".join(
+                f'<geom name="finger{k}_{j}" type="box" size="{_fmt(half)}" pos="{_fmt(c)}" '
+                f'quat="{_fmt(quat_yaw_pitch(0.0, pitch))}" {common}/>'
+                for j, (c, pitch, half) in enumerate(g.finger_plates())
+            )
+            out.append(f'<body name="finger{k}" mocap="true">{plates}</body>')
+        return out
+
+    def _hinges(self, stiffness: float, damping: float) -> str:
+        arm = self.params.physics.armature
+        return "".join(
+            f'<joint type="hinge" axis="{ax}" stiffness="{stiffness:.6g}" '
+            f'damping="{damping:.6g}" armature="{arm:.3g}"/>'
+            for ax in ("1 0 0", "0 1 0")
+        )
+
+    def _segment_geom(self, d: np.ndarray, radius: float, density: float) -> str:
+        mass = density * math.pi * radius**2 * float(np.linalg.norm(d))
+        return (
+            f'<geom type="capsule" size="{radius:.5g}" fromto="0 0 0 {_fmt(d)}" '
+            f'mass="{mass:.6g}" contype="{BIT_SEGMENT}" conaffinity="{BIT_GRIPPER}"/>'
+        )
+
+    def _truss_xml(self, t, berries_by_point: dict[tuple[int, int], list[Berry]]) -> str:
+        p = self.params.physics
+        pts = [np.array(x) for x in t.points]
+        r = p.stem_diameter / 2
+
+        def berries_beyond(i: int) -> tuple[int, ...]:
+            return tuple(b.id for (tid, j), bs in berries_by_point.items()
+                         if tid == t.id and j > i for b in bs)
+
+        def segment(i: int) -> str:
+            d = pts[i + 1] - pts[i]
+            k = p.segment_stiffness(p.stem_diameter, p.stem_modulus, float(np.linalg.norm(d)))
+            rel = pts[i] - pts[i - 1] if i > 0 else pts[0]
+            name = f"stem{t.id}_{i}"
+            self._pending.append((name, d, r, t.id, berries_beyond(i)))
+            here = berries_by_point.get((t.id, i + 1), [])
+            inner = "".join(self._peduncle_xml(b, d) for b in here)
+            child = segment(i + 1) if i + 2 < len(pts) else ""
+            return (
+                f'<body name="{name}" pos="{_fmt(rel)}">'
+                + self._hinges(k, p.stem_damping)
+                + self._segment_geom(d, r, p.peduncle_density)
+                + inner + child + "</body>"
+            )
+
+        return segment(0)
+
+    def _peduncle_xml(self, b: Berry, parent_tip: np.ndarray) -> str:
+        p = self.params.physics
+        pts = [np.array(x) for x in b.peduncle]
+        r = p.peduncle_diameter / 2
+
+        def segment(i: int, rel: np.ndarray) -> str:
+            d = pts[i + 1] - pts[i]
+            k = p.segment_stiffness(p.peduncle_diameter, p.peduncle_modulus,
+                                    float(np.linalg.norm(d)))
+            name = f"ped{b.id}_{i}"
+            self._pending.append((name, d, r, b.truss, (b.id,)))
+            child = segment(i + 1, d) if i + 2 < len(pts) else self._berry_xml(b, d)
+            return (
+                f'<body name="{name}" pos="{_fmt(rel)}">'
+                + self._hinges(k, p.peduncle_damping)
+                + self._segment_geom(d, r, p.peduncle_density)
+                + child + "</body>"
+            )
+
+        return segment(0, parent_tip)
+
+    def _berry_geom(self, b: Berry, name: str) -> str:
+        p = self.params.physics
+        a, c = self._berry_semi_axes(b)
+        return (
+            f'<geom name="{name}" type="capsule" size="{a:.5g} {max(c - a, 1e-4):.5g}" '
+            f'pos="0 0 {-b.length / 2:.5g}" mass="{b.mass:.6g}" contype="{BIT_BERRY}" '
+            f'conaffinity="{BIT_BERRY | BIT_GRIPPER | BIT_LEAF | BIT_STATIC}" '
+            f'friction="{p.friction_berry} 0.005 0.0001" condim="3"/>'
+        )
+
+    @staticmethod
+    def _berry_semi_axes(b: Berry) -> tuple[float, float]:
+        """Collision shape half-sizes (equatorial radius, axial half-length) [m]: a capsule
+        (fast analytic contacts) of the berry's diameter and length; flowers are a small
+        ball (their petals yield)."""
+        if b.is_flower:
+            return b.diameter * 0.3, b.diameter * 0.3
+        return b.diameter / 2, b.length / 2
+
+    def _berry_xml(self, b: Berry, rel: np.ndarray) -> str:
+        """The berry, rigid on the end of its peduncle: the calyx is its body origin and
+        its local ``-z`` is its axis."""
+        q = quat_from_z_to(b.axis)
+        return (f'<body name="berry{b.id}" pos="{_fmt(rel)}" quat="{_fmt(q)}">'
+                + self._berry_geom(b, f"berry{b.id}") + "</body>")
+
+    def _loose_xml(self, k: int) -> str:
+        """A parked free body that takes over a berry when its peduncle is cut."""
+        return (
+            f'<body name="loose{k}" pos="{k * 0.2} 0 -5" gravcomp="1"><freejoint/>'
+            f'<geom name="loose{k}" type="capsule" size="0.01 0.001" pos="0 0 -0.01" '
+            f'mass="0.01" contype="0" conaffinity="0" '
+            f'friction="{self.params.physics.friction_berry} 0.005 0.0001" condim="3"/>'
+            "</body>"
+        )
+
+    def _leaf_xml(self, lf) -> str:
+        p = self.params.physics
+        base, centre, normal = (np.array(v) for v in (lf.base, lf.centre, lf.normal))
+        d = centre - base
+        # blade frame: local z along the normal
+        q = quat_from_z_to(-normal)
+        half = lf.size * 0.85
+        return (
+            f'<body name="leaf{lf.id}" pos="{_fmt(base)}">'
+            + "".join(
+                f'<joint type="hinge" axis="{ax}" stiffness="{p.petiole_stiffness}" '
+                f'damping="{p.petiole_damping}" armature="{p.armature * 10:.3g}"/>'
+                for ax in ("1 0 0", "0 1 0")
+            )
+            + f'<geom type="capsule" size="0.0015" fromto="0 0 0 {_fmt(d)}" mass="0.0005" '
+            f'contype="{BIT_SEGMENT}" conaffinity="{BIT_GRIPPER}"/>'
+            f'<geom type="box" size="{half:.4g} {half:.4g} 0.0008" pos="{_fmt(d)}" '
+            f'quat="{_fmt(q)}" '
+            f'mass="{p.leaf_mass}" contype="{BIT_LEAF}" conaffinity="{BIT_BERRY | BIT_GRIPPER}" '
+            f'friction="{p.friction_leaf} 0.005 0.0001"/>'
+            "</body>"
+        )
+
+    # ----- indices --------------------------------------------------------------------
+
+    def _index(self) -> None:
+        m = self.model
+        name = lambda kind, n: mujoco.mj_name2id(m, kind, n)  # noqa: E731
+        B = mujoco.mjtObj.mjOBJ_BODY
+        self.segments = [
+            Segment(body=name(B, nm), tip=d, radius=r, object_id=oid, cuts=cuts)
+            for nm, d, r, oid, cuts in self._pending
+        ]
+        self.berry_body = {b.id: name(B, f"berry{b.id}") for b in self.scene.berries}
+        self.leaf_body = {lf.id: name(B, f"leaf{lf.id}") for lf in self.scene.leaves}
+        self.loose_body = [name(B, f"loose{k}") for k in range(self.params.physics.loose_pool)]
+        self.loose_of: dict[int, int] = {}  # berry id -> pool slot
+        self._slot_berry: list[int | None] = [None] * len(self.loose_body)
+        self._slot_age: list[float] = [0.0] * len(self.loose_body)
+        self.gripper_body = name(B, "gripper")
+        g = self.params.gripper
+        self.finger_body = [name(B, f"finger{k}") for k in range(g.finger_count)]
+        self.gripper_mocap = int(m.body_mocapid[self.gripper_body])
+        self.finger_mocap = [int(m.body_mocapid[b]) for b in self.finger_body]
+        # geom -> berry id (or -1); geom -> finger index (or -1); geom is gripper
+        self.geom_berry = np.full(m.ngeom, -1, dtype=np.int64)
+        for bid, body in self.berry_body.items():
+            self.geom_berry[m.body_geomadr[body]] = bid
+        self.geom_finger = np.full(m.ngeom, -1, dtype=np.int64)
+        self.geom_gripper = np.zeros(m.ngeom, dtype=bool)
+        for k, body in enumerate(self.finger_body):
+            adr, num = m.body_geomadr[body], m.body_geomnum[body]
+            self.geom_finger[adr:adr + num] = k
+            self.geom_gripper[adr:adr + num] = True
+        adr, num = m.body_geomadr[self.gripper_body], m.body_geomnum[self.gripper_body]
+        self.geom_gripper[adr:adr + num] = True
+
+    # ----- state ----------------------------------------------------------------------
+
+    @property
+    def time(self) -> float:
+        """Simulated time [s]."""
+        return float(self.data.time)
+
+    def berry_frame_body(self, berry_id: int) -> int:
+        """The body that carries the berry now (its attached body, or its free body once
+        cut); its origin is the calyx and its local ``-z`` the berry axis."""
+        slot = self.loose_of.get(berry_id)
+        return self.berry_body[berry_id] if slot is None else self.loose_body[slot]
+
+    def berry_pose(self, berry_id: int) -> tuple[np.ndarray, np.ndarray]:
+        """Calyx position [m] and 3x3 rotation of the berry (local ``-z`` = its axis)."""
+        return self.body_pose(self.berry_frame_body(berry_id))
+
+    def berry_position(self, berry_id: int) -> np.ndarray:
+        """Centre of the berry's body [m]."""
+        pos, rot = self.berry_pose(berry_id)
+        b = self.scene.berry(berry_id)
+        return pos + rot @ np.array([0.0, 0.0, -b.length / 2])
+
+    def berry_positions(self) -> dict[int, np.ndarray]:
+        """Centre of every berry and flower [m], by id."""
+        return {b.id: self.berry_position(b.id) for b in self.scene.berries}
+
+    def berry_calyx(self, berry_id: int) -> np.ndarray:
+        return self.berry_pose(berry_id)[0]
+
+    def berry_attachment(self, berry_id: int) -> np.ndarray:
+        """Where the berry's peduncle leaves the truss [m]."""
+        seg = next(s for s in self.segments if s.cuts == (berry_id,))
+        return self.data.xpos[seg.body].copy()
+
+    def body_pose(self, body: int) -> tuple[np.ndarray, np.ndarray]:
+        """Position [m] and 3x3 rotation of a body."""
+        return self.data.xpos[body].copy(), self.data.xmat[body].reshape(3, 3).copy()
+
+    def is_detached(self, berry_id: int) -> bool:
+        return berry_id in self.cut_ids
+
+    # ----- gripper --------------------------------------------------------------------
+
+    def set_gripper(self, tool: np.ndarray, yaw: float, finger_angle: np.ndarray) -> None:
+        """Place the gripper: tool point ``tool`` [m] (open fingertips, on the axis), yaw
+        [rad] about ``z``, per-finger angle [rad, + outwards, 0 closed]."""
+        g: GripperGeometry = self.params.gripper
+        self.tool_pos = np.asarray(tool, dtype=float).copy()
+        self.tool_yaw = float(yaw)
+        self.finger_angle = np.asarray(finger_angle, dtype=float).copy()
+        pivot_z = self.tool_pos[2] - g.pivot_below_tool
+        d = self.data
+        d.mocap_pos[self.gripper_mocap] = [self.tool_pos[0], self.tool_pos[1], pivot_z]
+        d.mocap_quat[self.gripper_mocap] = quat_yaw_pitch(self.tool_yaw, 0.0)
+        for k, mid in enumerate(self.finger_mocap):
+            az = self.tool_yaw + 2 * math.pi * k / g.finger_count
+            d.mocap_pos[mid] = [
+                self.tool_pos[0] + g.pivot_radius * math.cos(az),
+                self.tool_pos[1] + g.pivot_radius * math.sin(az),
+                pivot_z,
+            ]
+            d.mocap_quat[mid] = quat_yaw_pitch(az, float(self.finger_angle[k]))
+
+    # ----- stepping -------------------------------------------------------------------
+
+    def step(self, n: int = 1) -> None:
+        """Advance ``n`` physics steps, logging gripper contacts after each."""
+        m, d = self.model, self.data
+        force6 = np.zeros(6)
+        dt = m.opt.timestep
+        for _ in range(n):
+            mujoco.mj_step(m, d)
+            self.finger_force[:] = 0.0
+            self.finger_penetration[:] = 0.0
+            ncon = d.ncon
+            if ncon == 0:
+                self.contacts.end_step(set())
+                continue
+            geoms = d.contact.geom[:ncon]
+            grip = self.geom_gripper[geoms]
+            idx = np.nonzero(grip[:, 0] | grip[:, 1])[0]
+            touched: set[int] = set()
+            for i in idx:
+                g1, g2 = int(geoms[i, 0]), int(geoms[i, 1])
+                mujoco.mj_contactForce(m, d, int(i), force6)
+                f = abs(float(force6[0]))
+                other = g2 if self.geom_gripper[g1] else g1
+                mine = g1 if self.geom_gripper[g1] else g2
+                k = self.geom_finger[mine]
+                if k >= 0:
+                    self.finger_force[k] += f
+                    self.finger_penetration[k] = max(self.finger_penetration[k],
+                                                     -float(d.contact.dist[i]))
+                bid = int(self.geom_berry[other])
+                if bid >= 0:
+                    touched.add(bid)
+                    self.contacts.record(bid, f, float(d.time), dt)
+            self.contacts.end_step(touched)
+
+    def advance(self, dt: float) -> None:
+        """Advance by ``dt`` seconds (rounded to whole steps)."""
+        self.step(max(0, round(dt / self.model.opt.timestep)))
+
+    def settle(self) -> None:
+        """Let the plant sag under gravity to its rest pose, then clear the contact log
+        (time restarts at 0).
+
+        Relaxation with kinetic damping: whenever the kinetic energy passes a peak, the
+        velocities are zeroed, which drains the swing energy mode by mode so the plant
+        converges to its static equilibrium within the settle time."""
+        m, d = self.model, self.data
+        n = round(self.params.physics.settle_time / m.opt.timestep)
+        m.opt.enableflags |= int(mujoco.mjtEnableBit.mjENBL_ENERGY)
+        prev = 0.0
+        for _ in range(n):
+            mujoco.mj_step(m, d)
+            ke = float(d.energy[1])
+            if ke < prev:
+                d.qvel[:] = 0.0
+                ke = 0.0
+            prev = ke
+        m.opt.enableflags &= ~int(mujoco.mjtEnableBit.mjENBL_ENERGY)
+        d.qvel[:] = 0.0
+        self.data.time = 0.0
+        mujoco.mj_forward(self.model, self.data)
+        self.contacts = ContactLog()
+
+    # ----- cutting --------------------------------------------------------------------
+
+    def segment_points(self, seg: Segment) -> tuple[np.ndarray, np.ndarray]:
+        pos, rot = self.body_pose(seg.body)
+        return pos, pos + rot @ seg.tip
+
+    def segments_through_disc(self, centre: np.ndarray, radius: float) -> list[Segment]:
+        """Chain segments crossing the horizontal disc at ``centre`` of ``radius`` [m]."""
+        out = []
+        for seg in self.segments:
+            a, b = self.segment_points(seg)
+            za, zb = a[2] - centre[2], b[2] - centre[2]
+            if za * zb > 0 or za == zb:
+                continue
+            t = za / (za - zb)
+            p = a + t * (b - a)
+            if math.hypot(p[0] - centre[0], p[1] - centre[1]) <= radius + seg.radius:
+                out.append(seg)
+        return out
+
+    def detach(self, berry_ids: set[int] | tuple[int, ...]) -> set[int]:
+        """Cut ``berry_ids`` free of their peduncles; returns the ones newly detached."""
+        new = set()
+        for bid in sorted(berry_ids):
+            if bid not in self.cut_ids:
+                self._release(bid)
+                self.cut_ids.add(bid)
+                new.add(bid)
+        return new
+
+    def _free_slot(self) -> int:
+        for k, owner in enumerate(self._slot_berry):
+            if owner is None:
+                return k
+        k = int(np.argmin(self._slot_age))  # reuse the one cut longest ago
+        old = self._slot_berry[k]
+        if old is not None:
+            self.loose_of.pop(old, None)
+            self.retired.add(old)
+        return k
+
+    def _release(self, bid: int) -> None:
+        m, d = self.model, self.data
+        b = self.scene.berry(bid)
+        body = self.berry_body[bid]
+        k = self._free_slot()
+        lb = self.loose_body[k]
+        lgeom = int(m.body_geomadr[lb])
+        bgeom = int(m.body_geomadr[body])
+        a, c = self._berry_semi_axes(b)
+        m.geom_size[lgeom] = [a, max(c - a, 1e-4), 0.0]
+        m.geom_pos[lgeom] = [0.0, 0.0, -b.length / 2]
+        m.geom_rbound[lgeom] = c + 1e-3
+        m.geom_aabb[lgeom] = [0.0, 0.0, 0.0, a, a, c]
+        m.geom_contype[lgeom] = m.geom_contype[bgeom]
+        m.geom_conaffinity[lgeom] = m.geom_conaffinity[bgeom]
+        m.body_contype[lb] = m.geom_contype[bgeom]  # the broadphase filters bodies first
+        m.body_conaffinity[lb] = m.geom_conaffinity[bgeom]
+        m.body_mass[lb] = b.mass
+        m.body_inertia[lb] = m.body_inertia[body]
+        m.body_ipos[lb] = m.body_ipos[body]
+        m.body_iquat[lb] = m.body_iquat[body]
+        m.body_gravcomp[lb] = 0.0
+        vel = np.zeros(6)
+        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, body, vel, 0)
+        qadr = int(m.jnt_qposadr[m.body_jntadr[lb]])
+        vadr = int(m.jnt_dofadr[m.body_jntadr[lb]])
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, d.xmat[body])
+        d.qpos[qadr:qadr + 3] = d.xpos[body]
+        d.qpos[qadr + 3:qadr + 7] = quat
+        d.qvel[vadr:vadr + 3] = vel[3:]  # world-frame linear velocity of the calyx
+        d.qvel[vadr + 3:vadr + 6] = d.xmat[body].reshape(3, 3).T @ vel[:3]  # local angular
+        # the attached copy leaves the physics: no contacts, (almost) no load on the stump
+        m.geom_contype[bgeom] = 0
+        m.geom_conaffinity[bgeom] = 0
+        m.body_mass[body] = 1e-7
+        m.body_inertia[body] = [1e-12, 1e-12, 1e-12]
+        self.geom_berry[lgeom] = bid
+        self.geom_berry[bgeom] = -1
+        self._slot_berry[k] = bid
+        self._slot_age[k] = self.time
+        self.loose_of[bid] = k
+        mujoco.mj_forward(m, d)
