@@ -236,19 +236,23 @@ class PerceptionConfig:
     target localisation (paper sec. 3.1)."""
 
     background_hsi_min: tuple[int, int, int] = _field(
-        (-128, 40, 30), "kept colours: lowest (hue, saturation, intensity); drops silver and black"
+        (-128, 10, 24), "kept colours: lowest (hue, saturation, intensity); drops silver and black"
     )
     background_hsi_max: tuple[int, int, int] = _field(
         (127, 255, 255), "kept colours: highest (hue, saturation, intensity)"
     )
     ripe_hsi_min: tuple[int, int, int] = _field(
-        (-18, 110, 35), "ripe red: lowest (hue, saturation, intensity)"
+        (-18, 90, 22), "ripe red: lowest (hue, saturation, intensity)"
     )
     ripe_hsi_max: tuple[int, int, int] = _field(
         (10, 255, 255), "ripe red: highest (hue, saturation, intensity)"
     )
-    min_area_px: int = _field(150, "smallest berry mask", unit="px", ge=1)
+    min_area_px: int = _field(350, "smallest berry mask", unit="px", ge=1)
     split_touching: bool = _field(True, "split touching berries at their distance ridge")
+    depth_jump: float = _field(
+        0.015, "a depth step this large between neighbouring pixels separates berries",
+        unit="m", ge=0,
+    )
     mask_erode_px: int = _field(
         2, "mask erosion before localising (drops flying pixels at edges)", unit="px", ge=0, le=20
     )

@@ -113,6 +113,7 @@ class SimCamera:
             [np.full(len(p.verts), i) for i, p in enumerate(dynamic)]
         )
         vert_off = np.cumsum([0] + [len(p.verts) for p in dynamic])
+        self._dyn_vert_off = vert_off
         trs = [p.tris + vert_off[i] for i, p in enumerate(dynamic)]
         self._dyn_tris = np.concatenate(trs).astype(np.uint32)
         self._static_tris = self._static[1].astype(np.uint32)
@@ -147,6 +148,42 @@ class SimCamera:
             frame_id=self.frame_count, extra={"instance": frame["instance"],
                                               "true_depth": frame["true_depth"]},
         )
+
+    def object_mesh(self, instance: int, material: str | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """Vertices (arm frame, current pose) and triangles of object ``instance`` (only its
+        parts of ``material`` if given); empty arrays when there is none."""
+        dyn = self._dynamic_vertices().astype(np.float32)
+        parts = [
+            (dyn[self._dyn_vert_off[i] : self._dyn_vert_off[i + 1]], p.tris)
+            for i, p in enumerate(self._dyn_parts)
+            if p.instance == instance and (material is None or p.material == material)
+        ]
+        return meshes.merge(parts)
+
+    def unoccluded_pixels(self, instance: int, material: str | None = None) -> int:
+        """How many pixels object ``instance`` (only its parts of ``material``, if given)
+        would cover at its current pose with nothing in front of it: the denominator of
+        its visible fraction in a frame (ground truth for perception tests)."""
+        v, f = self.object_mesh(instance, material)
+        if len(v) == 0:
+            return 0
+        cam = self.camera_to_arm.inverse().apply(v.astype(float))
+        if np.any(cam[:, 2] <= 1e-3):
+            return 0
+        k = self._intrinsics
+        u = cam[:, 0] * k.fx / cam[:, 2] + k.cx
+        w = cam[:, 1] * k.fy / cam[:, 2] + k.cy
+        u0, u1 = max(0, int(np.floor(u.min()))), min(k.width, int(np.ceil(u.max())) + 1)
+        v0, v1 = max(0, int(np.floor(w.min()))), min(k.height, int(np.ceil(w.max())) + 1)
+        if u0 >= u1 or v0 >= v1:
+            return 0
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)),
+                            o3d.core.Tensor(f.astype(np.uint32)))
+        rays = np.ascontiguousarray(self._rays_np[v0:v1, u0:u1])
+        t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        return int(np.count_nonzero(np.isfinite(t)))
 
     # ----- rays -----------------------------------------------------------------------
 

@@ -63,16 +63,34 @@ class ColourDetectorParams:
     """Thresholds of the colour detector (ripe strawberry red in PCL packed HSI)."""
 
     ripe: HSILimits = field(
-        default_factory=lambda: HSILimits(h_min=-18, h_max=10, s_min=110, i_min=35)
+        default_factory=lambda: HSILimits(h_min=-18, h_max=10, s_min=90, i_min=22)
     )
-    min_area_px: int = 150
+    min_area_px: int = 350
     open_px: int = 3
-    close_px: int = 5
+    close_px: int = 9
     split_touching: bool = True
+    #: Neighbouring pixels whose depths differ by more than this belong to different
+    #: objects (touching berries at different distances are cut apart there).
+    depth_jump: float = 0.015
     #: A second distance-transform peak must be at least this fraction of the highest one.
     peak_ratio: float = 0.55
     #: Peaks closer than this fraction of the larger radius belong to one berry.
     peak_separation: float = 1.0
+
+
+def depth_edges(depth: np.ndarray, jump: float) -> np.ndarray:
+    """Pixels next to a depth step larger than ``jump`` metres (or to missing depth)."""
+    d = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
+    edge = np.zeros(d.shape, dtype=bool)
+    for axis in (0, 1):
+        step = np.abs(np.diff(d, axis=axis)) > jump
+        if axis == 0:
+            edge[1:] |= step
+            edge[:-1] |= step
+        else:
+            edge[:, 1:] |= step
+            edge[:, :-1] |= step
+    return edge & (d > 0)
 
 
 def _disk(size: int) -> np.ndarray:
@@ -114,13 +132,20 @@ class ColourDetector:
             mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _disk(p.open_px))
         if p.close_px > 1:
             mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, _disk(p.close_px))
-        return mask.astype(bool)
+        # Fill enclosed holes (specular highlights, seeds): outer contours drawn filled.
+        contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        filled = np.zeros_like(mask)
+        cv2.drawContours(filled, contours, -1, 1, thickness=cv2.FILLED)
+        return filled.astype(bool)
 
     def detect(self, frame: RGBDFrame) -> list[Detection]:
         rgb = np.asarray(frame.rgb)
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise ValueError(f"RGB image must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
-        return self.detect_mask(self.candidate_mask(rgb))
+        mask = self.candidate_mask(rgb)
+        if self.params.split_touching and self.params.depth_jump > 0:
+            mask &= ~depth_edges(np.asarray(frame.depth), self.params.depth_jump)
+        return self.detect_mask(mask)
 
     def detect_mask(self, mask: np.ndarray) -> list[Detection]:
         """Detections from a boolean candidate mask (components, split, size filter)."""

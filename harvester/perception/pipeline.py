@@ -21,7 +21,7 @@ import numpy as np
 
 from harvester.config import Config, PerceptionConfig
 from harvester.geometry import Box, Transform
-from harvester.hardware import RGBDFrame
+from harvester.hardware import CameraIntrinsics, RGBDFrame
 from harvester.perception.deproject import FrameError, deproject
 from harvester.perception.detector import (
     ColourDetector,
@@ -35,6 +35,24 @@ from harvester.perception.roi import count_blocks, occupancy, scaled_thresholds
 
 #: Fewest valid points a detection needs to be localised.
 MIN_TARGET_POINTS = 20
+
+#: The target's own points: its mask grown by this many pixels (the silhouette's rim and
+#: the depth-edge lines the detector cut out are the target's too, not obstacles).
+OWN_MARGIN_PX = 2
+
+
+def _grown_pixels(det: Detection, margin: int, width: int, height: int) -> np.ndarray:
+    """Flat pixel indices of a detection's mask grown by ``margin`` pixels."""
+    if margin <= 0:
+        return det.pixels(width)
+    u0, v0, u1, v1 = det.bbox
+    a, b = max(0, u0 - margin), max(0, v0 - margin)
+    c, d = min(width, u1 + margin), min(height, v1 + margin)
+    crop = np.zeros((d - b, c - a), dtype=np.uint8)
+    crop[v0 - b : v1 - b, u0 - a : u1 - a] = det.mask
+    size = 2 * margin + 1
+    grown = cv2.dilate(crop, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size)))
+    return mask_pixels(grown.astype(bool), (a, b, c, d), width)
 
 
 @dataclass(frozen=True, eq=False)
@@ -64,6 +82,7 @@ def make_detector(config: PerceptionConfig) -> Detector:
                 ripe=limits(config.ripe_hsi_min, config.ripe_hsi_max),
                 min_area_px=config.min_area_px,
                 split_touching=config.split_touching,
+                depth_jump=config.depth_jump,
             )
         )
     raise ValueError(f"perception.detector: unknown detector {config.detector!r}")
@@ -85,13 +104,24 @@ def _check_frame(frame: RGBDFrame) -> None:
 
 
 def localise(
-    points_cam: np.ndarray, camera_to_arm: Transform, erode_px: float = 0.0, focal: float = 1.0
+    points_cam: np.ndarray,
+    pixels: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    camera_to_arm: Transform,
+    erode_px: float = 0.0,
 ) -> tuple[np.ndarray, Box] | None:
-    """Centre and box (arm frame) of one berry from its visible points (camera frame).
+    """Centre and box (arm frame) of one berry from its visible points (camera frame) and
+    their flat pixel indices.
 
-    ``erode_px`` is how far (pixels) the mask was eroded and ``focal`` the focal length in
-    pixels: the lateral extent is widened by that much again. Returns ``None`` when too few
-    points survive the outlier rejection.
+    * Depth outliers (flying pixels at the silhouette) are dropped (median +/- 4 MAD).
+    * The berry's centre lies on the ray through the middle of its silhouette, one radius
+      behind the visible front surface on that ray; the radius is half the silhouette's
+      width (the berry is taken to be round in cross-section).
+    * The box is axis-aligned in the arm frame: the visible extent in ``x`` and ``z``, and
+      as deep (``y``) as it is wide.
+
+    ``erode_px`` is how far (pixels) the mask was eroded: the extents are widened by that
+    much again. Returns ``None`` when too few points survive.
     """
     if len(points_cam) < MIN_TARGET_POINTS:
         return None
@@ -102,24 +132,28 @@ def localise(
     p = points_cam[keep].astype(np.float64)
     if len(p) < MIN_TARGET_POINTS:
         return None
-    pad = erode_px * float(np.median(p[:, 2])) / focal
-    x_lo, x_hi = np.percentile(p[:, 0], [0.5, 99.5]) + (-pad, pad)
-    y_lo, y_hi = np.percentile(p[:, 1], [0.5, 99.5]) + (-pad, pad)
-    width = x_hi - x_lo
-    cx, cy = (x_lo + x_hi) / 2.0, (y_lo + y_hi) / 2.0
-    # The visible front: points near the middle of the silhouette are the nearest surface.
-    r_lat = max(width / 2.0, 1e-3)
-    near_axis = np.hypot(p[:, 0] - cx, p[:, 1] - cy) <= 0.5 * r_lat
-    front = float(np.median(p[near_axis, 2])) if np.any(near_axis) else float(p[:, 2].min())
-    ray = np.array([cx, cy, front])
+    k = intrinsics
+    v, u = np.divmod(pixels[keep], k.width)
+    u_lo, u_hi = np.percentile(u, [0.5, 99.5])
+    v_lo, v_hi = np.percentile(v, [0.5, 99.5])
+    ray = np.array([((u_lo + u_hi) / 2 - k.cx) / k.fx, ((v_lo + v_hi) / 2 - k.cy) / k.fy, 1.0])
     ray /= np.linalg.norm(ray)
-    centre_cam = np.array([cx, cy, front]) + ray * r_lat
-    half = np.array([width / 2.0, (y_hi - y_lo) / 2.0, width / 2.0])
-    corners = centre_cam + half * np.array(
-        [[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]
-    )
-    corners_arm = camera_to_arm.apply(corners)
-    return camera_to_arm.apply(centre_cam), Box(corners_arm.min(0), corners_arm.max(0))
+
+    arm = camera_to_arm.apply(p)
+    pad = erode_px * med / k.fx
+    x_lo, x_hi = np.percentile(arm[:, 0], [0.5, 99.5])
+    z_lo, z_hi = np.percentile(arm[:, 2], [0.5, 99.5])
+    width = x_hi - x_lo + 2.0 * pad
+    height = z_hi - z_lo + 2.0 * pad
+    radius = max(width / 2.0, 1e-3)
+
+    # The front surface on the centre ray: the range of the points seen close to that ray.
+    rng = np.linalg.norm(p, axis=1)
+    off_ray = np.linalg.norm(p - np.outer(p @ ray, ray), axis=1)
+    near = off_ray <= 0.4 * radius
+    front = float(np.median(rng[near])) if np.any(near) else float(rng.min())
+    centre = camera_to_arm.apply(ray * (front + radius))
+    return centre, Box.from_centre_size(centre, np.array([width, width, height]))
 
 
 def perceive(
@@ -162,7 +196,7 @@ def perceive(
     detections = (detector or make_detector(pc)).detect(frame)
     targets: list[Target] = []
     for det in detections:
-        own = where[det.pixels(k.width)]
+        own = where[_grown_pixels(det, OWN_MARGIN_PX, k.width, k.height)]
         own = own[own >= 0]
         inner = det.mask
         if pc.mask_erode_px > 0:
@@ -172,7 +206,7 @@ def perceive(
         if len(inner_idx) < MIN_TARGET_POINTS:
             inner_idx = own
         eroded = pc.mask_erode_px if len(inner_idx) < len(own) else 0
-        located = localise(points_cam[inner_idx], camera_to_arm, eroded, k.fx)
+        located = localise(points_cam[inner_idx], pixels[inner_idx], k, camera_to_arm, eroded)
         if located is None:
             continue
         centre, box = located

@@ -1,0 +1,1 @@
+"""Evaluation on the simulated robot (application layer: may use ``sim_drivers``)."""
