@@ -23,7 +23,7 @@ system-deps:
 		$(SUDO) apt-get update -qq && $(SUDO) apt-get install -y -qq libusb-1.0-0; fi
 
 run: $(STAMP)
-	$(BIN)/harvester plan --paper-examples
+	$(BIN)/harvester run --cultivar murano --seed 1
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

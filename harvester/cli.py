@@ -120,6 +120,58 @@ def _config_show(args: argparse.Namespace, config: Config) -> int:
     return 0
 
 
+def _run(args: argparse.Namespace, config: Config) -> int:
+    import json
+
+    from harvester.app import format_summary, run_harvest
+    from harvester.logs import configure_logging
+
+    configure_logging(config.logging.format, config.logging.level, sys.stderr)
+    options = {"seed": args.seed, "cultivar": args.cultivar}
+
+    def progress(state: str, ctx) -> None:
+        attempt = None if ctx.attempt is None else ctx.attempt.record_id
+        print(
+            f"[{ctx.devices.clock():7.2f} s] {state}"
+            + (f" (attempt {attempt})" if attempt else ""),
+            file=sys.stderr,
+            flush=True,
+        )
+
+    summary = run_harvest(
+        config,
+        backend=args.backend,
+        policy=args.policy,
+        db=args.db,
+        options=options,
+        on_enter=progress,
+    )
+    if args.json:
+        print(json.dumps(summary, sort_keys=True))
+    else:
+        print(format_summary(summary))
+    return 0 if summary["final_state"] == "done" else 1
+
+
+def _sim_show(args: argparse.Namespace, config: Config) -> int:
+    from pathlib import Path
+
+    from sim_drivers.show import show
+
+    for path in show(args.seed, args.cultivar, Path(args.out)):
+        print(path)
+    return 0
+
+
+def _sim_firmware(args: argparse.Namespace, config: Config) -> int:
+    from sim_drivers import firmware
+
+    argv = ["--seed", str(args.seed), "--cultivar", args.cultivar] + (
+        ["--ideal"] if args.ideal else []
+    )
+    return int(firmware.main(argv) or 0)
+
+
 def _diagram(args: argparse.Namespace, config: Config) -> int:
     from states.machine import mermaid  # the application layer may use the states package
 
@@ -172,6 +224,31 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p_plan.set_defaults(func=_plan_command)
 
+    p_run = sub.add_parser("run", help="harvest one plant section and print a summary")
+    p_run.add_argument("--config", metavar="FILE", default=argparse.SUPPRESS)
+    p_run.add_argument("--backend", help="hardware backend (default: backend.name, 'sim')")
+    p_run.add_argument("--cultivar", default="murano", help="simulated cultivar profile")
+    p_run.add_argument("--seed", type=int, default=1, help="simulated scene seed")
+    p_run.add_argument("--policy", default="paper", choices=("paper", "none"))
+    p_run.add_argument("--db", default="harvest.db", help="attempt database (SQLite)")
+    p_run.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p_run.set_defaults(func=_run)
+
+    p_sim = sub.add_parser("sim", help="the simulated robot")
+    sim_sub = p_sim.add_subparsers(dest="sim_command", required=True, metavar="ACTION")
+    p_show = sim_sub.add_parser("show", help="write RGB, depth and overview pictures of a scene")
+    p_show.add_argument("--seed", type=int, default=1)
+    p_show.add_argument("--cultivar", default="murano")
+    p_show.add_argument("--out", default="out/scene", help="output folder")
+    p_show.set_defaults(func=_sim_show)
+    p_fw = sim_sub.add_parser(
+        "firmware", help="serve the emulated arm and gripper firmware on a pseudo-terminal"
+    )
+    p_fw.add_argument("--ideal", action="store_true", help="ideal devices instead of the simulator")
+    p_fw.add_argument("--seed", type=int, default=1)
+    p_fw.add_argument("--cultivar", default="murano")
+    p_fw.set_defaults(func=_sim_firmware)
+
     p_diagram = sub.add_parser(
         "diagram", help="print the harvest state machine as a Mermaid diagram (from the code)"
     )
@@ -185,7 +262,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         config = load_config(args.config)
         return int(args.func(args, config))
-    except (ConfigError, UsageError) as exc:
+    except (ConfigError, UsageError, ValueError) as exc:
         print(f"harvester: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
 

@@ -69,6 +69,16 @@ class SeparationParams:
     dz: float = _field(
         0.010, "rise during the drag step and again during the push-back", unit="m", ge=0, le=0.1
     )
+    swallow_rise: float = _field(
+        0.030,
+        "after layer 2, how far above the target's top the open fingertips rise to enclose "
+        "it: the berry then sits below the closing finger tips, above the palm, at the IR "
+        "sensors, and its peduncle crosses the cutter (for a cup 71 mm deep, IR 40 mm and "
+        "the converging finger tips 22 mm below the tool point)",
+        unit="m",
+        ge=0,
+        le=0.1,
+    )
     push_depth: float = _field(
         0.5,
         "how far below the target's bottom the fingertips push in layer 4, "

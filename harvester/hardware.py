@@ -11,10 +11,14 @@ No implementation lives here.
 from __future__ import annotations
 
 import enum
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from harvester.geometry import Transform
 
 # --------------------------------------------------------------------------------------
 # Errors
@@ -181,3 +185,27 @@ class Camera(Protocol):
 
     def capture(self) -> RGBDFrame:
         """Capture one aligned frame (blocks until it arrives, raises ``HardwareError``)."""
+
+
+# --------------------------------------------------------------------------------------
+# The robot as a whole
+# --------------------------------------------------------------------------------------
+
+
+@dataclass
+class Devices:
+    """The robot as the controller sees it: the three devices, the camera's extrinsics, and
+    the clock. ``sleep(dt)`` waits ``dt`` seconds: real time on hardware, simulated time in
+    the simulator (it advances the physics). ``close`` releases the devices. ``extra`` holds
+    what a backend offers beyond the Protocols (the simulator's ground truth, say); the
+    controller never relies on it."""
+
+    arm: Arm
+    gripper: Gripper
+    camera: Camera
+    camera_to_arm: Transform
+    clock: Callable[[], float]
+    sleep: Callable[[float], None]
+    name: str = "unknown"
+    close: Callable[[], None] = lambda: None
+    extra: dict[str, object] = field(default_factory=dict)

@@ -82,16 +82,27 @@ def wait_for(
 
 
 def gripper_monitor(
-    ctx: Context, check: Callable[[GripperReading], FailureReason | None]
+    ctx: Context,
+    check: Callable[[GripperReading], FailureReason | None],
+    hold_s: float = 0.0,
 ) -> Monitor:
-    """A per-cycle monitor from a gripper check: the check's reason stops the motion."""
+    """A per-cycle monitor from a gripper check: the check's reason stops the motion once it
+    has held for ``hold_s`` seconds without a break (0: at once). A gripper fault always
+    stops at once."""
+    since: list[float | None] = [None]
 
     def monitor(_: CycleInfo) -> str | None:
         reading = ctx.devices.gripper.read()
         if reading.fault:
             return FailureReason.SENSOR_FAULT.value
         reason = check(reading)
-        return None if reason is None else reason.value
+        if reason is None:
+            since[0] = None
+            return None
+        now = ctx.devices.clock()
+        if since[0] is None:
+            since[0] = now
+        return reason.value if now - since[0] >= hold_s else None
 
     return monitor
 

@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from harvester.config import Config
-from harvester.geometry import Transform
-from harvester.hardware import Arm, Camera, Gripper
+from harvester.hardware import Devices
 from harvester.motion.executor import TrajectoryExecutor
 from harvester.motion.scara import ScaraKinematics
 from harvester.motion.trajectory import TrajectoryPlanner
@@ -19,21 +17,6 @@ from harvester.perception.pipeline import Target, make_detector
 from harvester.planning.separation import SeparationPlan
 from harvester.records import AttemptStore, FailureReason, Outcome
 from states.policies import Policy
-
-
-@dataclass
-class Devices:
-    """The robot as the controller sees it: three Protocols, the camera's extrinsics, and
-    the clock. ``sleep(dt)`` waits ``dt`` seconds: real time on hardware, simulated time in
-    the simulator (it advances the physics)."""
-
-    arm: Arm
-    gripper: Gripper
-    camera: Camera
-    camera_to_arm: Transform
-    clock: Callable[[], float]
-    sleep: Callable[[float], None]
-    name: str = "unknown"
 
 
 @dataclass

@@ -30,7 +30,7 @@ def run(ctx: Context) -> str:
     reading = wait_for(ctx, lambda r: r.cutter in (CutterState.DONE, CutterState.JAMMED), timeout)
     if reading.cutter is not CutterState.DONE:
         raise StageAbort(FailureReason.CUT_FAILED, f"cutter {reading.cutter.value}")
-    assert ctx.attempt is not None
-    if ctx.attempt.plan is not None and ctx.attempt.plan.top is None:
-        record(ctx, "top", Outcome.SUCCESS, drag=None)
+    assert ctx.attempt is not None and ctx.attempt.plan is not None
+    top = ctx.attempt.plan.top
+    record(ctx, "top", Outcome.SUCCESS, drag=None if top is None else top.direction)
     return "cut"

@@ -33,6 +33,8 @@ def finish(ctx: Context, success: bool) -> None:
         stage,
         elapsed,
     )
+    if stage in ("bottom", "central", "top"):
+        record(ctx, stage, Outcome.FAILURE, reason=reason.value if reason else None)
     record(ctx, "whole", Outcome.SUCCESS if success else Outcome.FAILURE)
     ctx.results.append(
         AttemptSummary(

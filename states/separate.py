@@ -16,13 +16,18 @@ import numpy as np
 from harvester.records import FailureReason, Outcome
 from states.actions import (
     StageAbort,
-    berry_kept,
     gripper_monitor,
     move_through,
     off_centre,
     wait_for,
 )
 from states.context import Context
+
+#: A sensor condition must hold this long before it stops a motion (one noisy sample
+#: does not abort an attempt), s.
+SENSOR_HOLD_S = 0.02
+#: After the push-back, how long the berry may take to settle back in view, s.
+DRAG_SETTLE_S = 0.3
 
 #: The separation stage each state belongs to, for the records.
 STAGE_OF = {
@@ -75,7 +80,7 @@ def bottom_push(ctx: Context) -> str:
 
 def upward_zigzag(ctx: Context) -> str:
     plan = _plan(ctx)
-    move_through(ctx, plan.stage("central"), gripper_monitor(ctx, off_centre(ctx)))
+    move_through(ctx, plan.stage("central"), gripper_monitor(ctx, off_centre(ctx), SENSOR_HOLD_S))
     reading = wait_for(ctx, lambda r: r.berry_present, 0.2)
     if not reading.berry_present:
         raise StageAbort(FailureReason.BERRY_NOT_ENTERED, "no berry inside the gripper")
@@ -86,6 +91,10 @@ def upward_zigzag(ctx: Context) -> str:
 
 def drag(ctx: Context) -> str:
     plan = _plan(ctx)
-    move_through(ctx, plan.stage("top"), gripper_monitor(ctx, berry_kept))
-    record(ctx, "top", Outcome.SUCCESS, drag=plan.top.direction if plan.top else None)
-    return "dragged"
+    # While dragging, the berry lags on its peduncle against one side of the cup, where the
+    # IR sensors of the far side cannot see it: presence is judged after the push-back,
+    # which brings it back to the axis.
+    move_through(ctx, plan.stage("top"), gripper_monitor(ctx, lambda r: None))
+    if not wait_for(ctx, lambda r: r.berry_present, DRAG_SETTLE_S).berry_present:
+        raise StageAbort(FailureReason.BERRY_LOST, "the berry left the gripper during the drag")
+    return "dragged"  # the top stage succeeds with the cut (fingers closed, nothing caught)

@@ -13,6 +13,7 @@ from harvester.config import Config
 from harvester.hardware import (
     CameraIntrinsics,
     CutterState,
+    Devices,
     EmergencyStop,
     GripperReading,
     HardwareError,
@@ -20,7 +21,6 @@ from harvester.hardware import (
     RGBDFrame,
 )
 from harvester.motion.scara import ScaraKinematics
-from states.context import Devices
 
 
 @dataclass

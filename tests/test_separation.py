@@ -314,12 +314,13 @@ def test_plan_separation_waypoints_fig11a():
             [cx, cy, 0.30],  # layer 3 bottom
             [cx, cy, 0.32],  # layer 3 top
             [cx, cy, 0.34],  # layer 2 top = target top
-            [cx + dx, cy + dy, 0.35],  # drag, rising dz
-            [cx, cy, 0.36],  # push back, rising dz again
+            [cx, cy, 0.37],  # swallow: the fingertips rise swallow_rise above the target
+            [cx + dx, cy + dy, 0.38],  # drag, rising dz
+            [cx, cy, 0.39],  # push back, rising dz again
         ],
         atol=1e-12,
     )
-    assert plan.stages == ("bottom",) * 2 + ("central",) * 3 + ("top",) * 2
+    assert plan.stages == ("bottom",) * 2 + ("central",) * 4 + ("top",) * 2
     assert plan.labels[-2:] == ("drag", "push back")
     assert plan.stage("top").shape == (2, 3)
 
@@ -328,6 +329,8 @@ def test_plan_separation_bottom_and_central_zigzag():
     lo, hi = np.array([0.0, 0.40, 0.30]), np.array([0.03, 0.43, 0.34])
     layers = [set(), {"C_C", "R_C"}, {"C_F", "C_R"}, {"L_R", "C_R", "R_R"}]
     plan = plan_separation(layers, lo, hi, SeparationParams(n_up=2))
+    no_swallow = plan_separation(layers, lo, hi, SeparationParams(n_up=2, swallow_rise=0.0))
+    assert "swallow" not in no_swallow.labels and "swallow" in plan.labels
     c = np.array([0.015, 0.415])
     bottom = plan.stage("bottom")
     close(bottom[:, :2], c + np.array([[0, -0.05], [0, -0.05], [0, 0.05], [0, 0]]))
@@ -342,6 +345,7 @@ def test_plan_separation_bottom_and_central_zigzag():
         [0.005, 0, 0.32 + 0.02 / 3],
         [-0.005, 0, 0.32 + 0.04 / 3],
         [0, 0, 0.34],
+        [0, 0, 0.34 + 0.03],  # swallow
     ]
     close(central - np.array([*c, 0.0]), expected, atol=1e-12)
     assert plan.top is None and plan.stage("top").shape == (0, 3)

@@ -382,6 +382,7 @@ def plan_separation(
     * central: rise on the axis to ``z0``; in layer 3 (``[z0, z0 + h/2]``) and then layer 2
       (``[z0 + h/2, z1]``) visit ``n_up`` evenly spaced heights alternately at ``+D_u`` and
       ``-D_u`` and end on the axis at the layer's top (straight up for kind ``"none"``);
+      then rise ``swallow_rise`` more on the axis so the berry lies inside the cup;
     * top (only with a drag): drag to ``D_drag`` rising ``dz``, push back to the axis rising
       ``dz`` again.
     """
@@ -441,10 +442,13 @@ def plan_separation(
         for k, off in enumerate(push.offsets, start=1):
             add("central", f"{name} zig-zag {k}", off, z_lo + k * (z_hi - z_lo) / (n + 1))
         add("central", f"{name} top", np.zeros(2), z_hi)
+    z_swallow = z1 + params.swallow_rise
+    if params.swallow_rise > 0:
+        add("central", "swallow", np.zeros(2), z_swallow)
 
     if top is not None:
-        add("top", "drag", top.direction, z1 + params.dz)
-        add("top", "push back", np.zeros(2), z1 + 2.0 * params.dz)
+        add("top", "drag", top.direction, z_swallow + params.dz)
+        add("top", "push back", np.zeros(2), z_swallow + 2.0 * params.dz)
 
     return SeparationPlan(
         waypoints=_frozen(np.array(points)),

@@ -1,0 +1,118 @@
+"""The composition root: picks the backend by name, builds the machine, runs a harvest.
+
+Backends are entry points of the group ``harvester.backends`` (``sim`` and ``serial`` come
+with the project); a new robot's drivers register their own without editing the core.
+A backend is a callable ``create(config, **options) -> harvester.hardware.Devices``.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+from collections import Counter
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from harvester.config import Config, ConfigError
+from harvester.hardware import Devices
+from harvester.logs import get_logger
+from harvester.records import AttemptStore, Outcome
+from states.context import AttemptSummary, Context
+from states.machine import HarvestMachine
+from states.policies import get_policy
+
+#: Version of the ``harvester run --json`` summary (bump on any incompatible change).
+SUMMARY_SCHEMA = 1
+STAGE_NAMES = ("bottom", "central", "top")
+
+
+def backend_names() -> list[str]:
+    return sorted(ep.name for ep in importlib.metadata.entry_points(group="harvester.backends"))
+
+
+def load_backend(name: str) -> Callable[..., Devices]:
+    """The backend factory registered under ``name``."""
+    for ep in importlib.metadata.entry_points(group="harvester.backends"):
+        if ep.name == name:
+            return ep.load()
+    raise ConfigError(
+        "backend.name", None, f"unknown backend {name!r} (installed: {', '.join(backend_names())})"
+    )
+
+
+def summarise(results: list[AttemptSummary]) -> dict[str, Any]:
+    """The run summary (the ``--json`` schema, see the README)."""
+    n = len(results)
+    ok = sum(r.success for r in results)
+    stages = {}
+    for stage in STAGE_NAMES:
+        with_obstacles = [r for r in results if r.obstacles.get(stage, 0) > 0]
+        stages[stage] = {
+            "attempts": len(with_obstacles),
+            "successes": sum(r.stages.get(stage) is Outcome.SUCCESS for r in with_obstacles),
+        }
+    reasons = Counter(r.failure_reason.value for r in results if r.failure_reason is not None)
+    times = [r.manipulation_time_s for r in results]
+    return {
+        "schema": SUMMARY_SCHEMA,
+        "attempts": n,
+        "successes": ok,
+        "success_rate": ok / n if n else 0.0,
+        "stages": stages,
+        "failure_reasons": dict(sorted(reasons.items())),
+        "mean_manipulation_time_s": float(np.mean(times)) if times else None,
+    }
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    """The summary for a person."""
+    lines = [
+        f"harvest on {summary.get('backend', '?')} with policy {summary.get('policy', '?')}: "
+        f"{summary['successes']}/{summary['attempts']} picked "
+        f"({100 * summary['success_rate']:.0f} %), final state {summary.get('final_state')}",
+    ]
+    for stage, s in summary["stages"].items():
+        rate = f"{100 * s['successes'] / s['attempts']:.0f} %" if s["attempts"] else "-"
+        lines.append(
+            f"  {stage:<8s} {s['successes']}/{s['attempts']} with obstacles succeeded ({rate})"
+        )
+    if summary["failure_reasons"]:
+        reasons = ", ".join(f"{k} x{v}" for k, v in summary["failure_reasons"].items())
+        lines.append(f"  failures: {reasons}")
+    t = summary["mean_manipulation_time_s"]
+    lines.append(f"  mean manipulation time: {'-' if t is None else f'{t:.1f} s'}")
+    return "\n".join(lines)
+
+
+def run_harvest(
+    config: Config,
+    *,
+    backend: str | None = None,
+    policy: str = "paper",
+    db: str | Path = "harvest.db",
+    options: dict[str, Any] | None = None,
+    on_enter: Callable[[str, Context], None] | None = None,
+) -> dict[str, Any]:
+    """Harvest one plant section; the summary."""
+    name = backend or config.backend.name
+    log = get_logger("harvester.run")
+    devices = load_backend(name)(config, **(options or {}))
+    pol = get_policy(policy)
+    try:
+        with AttemptStore(db) as store:
+            interrupted = store.mark_interrupted()
+            if interrupted:
+                log.warning("interrupted_attempts_marked", attempts=interrupted)
+            run_id = store.start_run(devices.name, pol.name, dict(options or {}))
+            ctx = Context.create(config, devices, pol, store, run_id, log)
+            machine = HarvestMachine(ctx, on_enter)
+            final = machine.run()
+    finally:
+        devices.close()
+    summary = summarise(ctx.results)
+    summary.update(backend=devices.name, policy=pol.name, final_state=final, run_id=run_id)
+    if ctx.fault:
+        summary["fault"] = ctx.fault
+    return summary

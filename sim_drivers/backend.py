@@ -1,0 +1,26 @@
+"""The ``sim`` backend: a seeded simulated plant section behind the hardware Protocols.
+
+Registered as the entry point ``sim`` of the group ``harvester.backends``.
+"""
+
+from __future__ import annotations
+
+from harvester.config import Config
+from harvester.hardware import Devices
+from sim_drivers.robot import SimRobot
+
+
+def create(config: Config, *, seed: int = 0, cultivar: str = "murano", **_: object) -> Devices:
+    """The simulated robot of scene ``seed`` of ``cultivar`` as :class:`Devices`; its
+    :class:`SimRobot` (ground truth included) is in ``extra["robot"]``."""
+    robot = SimRobot.from_seed(seed, cultivar, config)
+    return Devices(
+        arm=robot.arm,
+        gripper=robot.gripper,
+        camera=robot.camera,
+        camera_to_arm=robot.camera_to_arm,
+        clock=lambda: robot.time,
+        sleep=robot.advance,
+        name=f"sim:{cultivar}:{seed}",
+        extra={"robot": robot},
+    )
