@@ -84,3 +84,15 @@ def test_vectorised_over_a_frame():
     assert h.shape == (72, 128) and h.dtype == np.int8
     y, x = 17, 99
     assert (h[y, x], s[y, x], i[y, x]) == hsi(*frame[y, x])
+
+
+def test_lookup_tables_match_the_direct_formulas_on_every_colour():
+    from harvester.perception.hsi import rgb_to_packed_hsi_reference
+
+    v = np.arange(0, 256, dtype=np.uint8)
+    r, g, b = np.meshgrid(v, v, v, indexing="ij")
+    every = np.stack([r, g, b], axis=-1).reshape(-1, 3)  # all 16.7 million colours
+    for chunk in np.array_split(every, 16):
+        fast, ref = rgb_to_packed_hsi(chunk), rgb_to_packed_hsi_reference(chunk)
+        for a, e in zip(fast, ref, strict=True):
+            np.testing.assert_array_equal(a, e)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from harvester.geometry import Transform
 from harvester.hardware import CameraIntrinsics
 
 
@@ -70,3 +71,49 @@ def project(points: np.ndarray, intrinsics: CameraIntrinsics) -> np.ndarray:
         [p[:, 0] * intrinsics.fx / z + intrinsics.cx, p[:, 1] * intrinsics.fy / z + intrinsics.cy],
         axis=1,
     )
+
+
+def valid_depth(
+    depth: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    min_depth: float = 0.0,
+    max_depth: float = np.inf,
+) -> np.ndarray:
+    """Boolean image of the pixels with a usable depth (finite, positive, in range)."""
+    d = check_depth(depth, intrinsics)
+    return np.isfinite(d) & (d > min_depth) & (d > 0) & (d <= max_depth)
+
+
+def deproject_to(
+    depth: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    camera_to_frame: Transform,
+    mask: np.ndarray | None = None,
+    min_depth: float = 0.0,
+    max_depth: float = np.inf,
+    pixels: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Like :func:`deproject`, but the points come out directly in another frame (the arm
+    frame, usually): ``p = t + depth * (R @ ray)``. ``float32`` points and their flat
+    pixel indices. ``pixels`` (flat indices, all with valid depth) replaces the search for
+    valid pixels when the caller already has them."""
+    d = check_depth(depth, intrinsics)
+    if pixels is None:
+        valid = valid_depth(d, intrinsics, min_depth, max_depth)
+        if mask is not None:
+            m = np.asarray(mask, dtype=bool)
+            if m.shape != d.shape:
+                raise FrameError(f"mask is {m.shape}, the depth image is {d.shape}")
+            valid &= m
+        pixels = np.flatnonzero(valid)
+    z = d.reshape(-1)[pixels].astype(np.float32)
+    k = intrinsics
+    v, u = np.divmod(pixels, k.width)
+    xr = ((u - k.cx) / k.fx).astype(np.float32)
+    yr = ((v - k.cy) / k.fy).astype(np.float32)
+    rot = camera_to_frame.rotation.astype(np.float32)
+    t = camera_to_frame.translation.astype(np.float32)
+    points = np.empty((len(pixels), 3), dtype=np.float32)
+    for j in range(3):
+        points[:, j] = (rot[j, 0] * xr + rot[j, 1] * yr + rot[j, 2]) * z + t[j]
+    return points, pixels

@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from harvester.hardware import RGBDFrame
-from harvester.perception.hsi import HSILimits, hsi_mask
+from harvester.perception.hsi import HSILimits, in_limits, rgb_to_packed_hsi
 
 
 @dataclass(frozen=True, eq=False)
@@ -124,10 +124,14 @@ class ColourDetector:
     def __init__(self, params: ColourDetectorParams | None = None) -> None:
         self.params = params or ColourDetectorParams()
 
-    def candidate_mask(self, rgb: np.ndarray) -> np.ndarray:
-        """The cleaned-up boolean mask of ripe-coloured pixels."""
+    def candidate_mask(
+        self, rgb: np.ndarray, hsi: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    ) -> np.ndarray:
+        """The cleaned-up boolean mask of ripe-coloured pixels (``hsi``: the frame's packed
+        HSI channels, if already computed)."""
         p = self.params
-        mask = hsi_mask(rgb, p.ripe).astype(np.uint8)
+        channels = hsi if hsi is not None else rgb_to_packed_hsi(rgb)
+        mask = in_limits(channels, p.ripe).astype(np.uint8)
         if p.open_px > 1:
             mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _disk(p.open_px))
         if p.close_px > 1:
@@ -138,13 +142,22 @@ class ColourDetector:
         cv2.drawContours(filled, contours, -1, 1, thickness=cv2.FILLED)
         return filled.astype(bool)
 
-    def detect(self, frame: RGBDFrame) -> list[Detection]:
+    def detect(
+        self, frame: RGBDFrame, hsi: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    ) -> list[Detection]:
+        """Detections, best first; ``hsi`` are the frame's packed HSI channels if the caller
+        has them already (the pipeline computes them once for the background filter too)."""
         rgb = np.asarray(frame.rgb)
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise ValueError(f"RGB image must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
-        mask = self.candidate_mask(rgb)
-        if self.params.split_touching and self.params.depth_jump > 0:
-            mask &= ~depth_edges(np.asarray(frame.depth), self.params.depth_jump)
+        mask = self.candidate_mask(rgb, hsi)
+        if self.params.split_touching and self.params.depth_jump > 0 and mask.any():
+            # Only the rows and columns that hold candidates need the depth steps.
+            rows = np.flatnonzero(mask.any(axis=1))
+            cols = np.flatnonzero(mask.any(axis=0))
+            r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+            depth = np.asarray(frame.depth)[r0:r1, c0:c1]
+            mask[r0:r1, c0:c1] &= ~depth_edges(depth, self.params.depth_jump)
         return self.detect_mask(mask)
 
     def detect_mask(self, mask: np.ndarray) -> list[Detection]:

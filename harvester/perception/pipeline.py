@@ -14,6 +14,7 @@ Steps (paper sec. 3.1, Fig. 9):
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import cv2
@@ -22,7 +23,7 @@ import numpy as np
 from harvester.config import Config, PerceptionConfig
 from harvester.geometry import Box, Transform
 from harvester.hardware import CameraIntrinsics, RGBDFrame
-from harvester.perception.deproject import FrameError, deproject
+from harvester.perception.deproject import FrameError, deproject_to, valid_depth
 from harvester.perception.detector import (
     ColourDetector,
     ColourDetectorParams,
@@ -30,7 +31,7 @@ from harvester.perception.detector import (
     Detector,
     mask_pixels,
 )
-from harvester.perception.hsi import HSILimits, hsi_mask
+from harvester.perception.hsi import HSILimits, in_limits, rgb_to_packed_hsi
 from harvester.perception.roi import count_blocks, occupancy, scaled_thresholds
 
 #: Fewest valid points a detection needs to be localised.
@@ -86,12 +87,6 @@ def make_detector(config: PerceptionConfig) -> Detector:
             )
         )
     raise ValueError(f"perception.detector: unknown detector {config.detector!r}")
-
-
-def _to_arm(points: np.ndarray, camera_to_arm: Transform) -> np.ndarray:
-    r = camera_to_arm.rotation.astype(np.float32)
-    t = camera_to_arm.translation.astype(np.float32)
-    return points @ r.T + t
 
 
 def _check_frame(frame: RGBDFrame) -> None:
@@ -161,25 +156,28 @@ def perceive(
     camera_to_arm: Transform,
     config: Config,
     detector: Detector | None = None,
+    timings: dict[str, float] | None = None,
 ) -> list[Target]:
     """Detected, localised ripe berries with their RoI block counts and occupancy.
 
     A frame with no valid depth gives no targets; a frame whose images disagree in size with
-    its intrinsics raises :class:`FrameError`.
+    its intrinsics raises :class:`FrameError`. ``timings``, if given, receives the seconds
+    spent per step (``deproject``, ``hsi``, ``detect``, ``targets``).
     """
+    clock = _Stopwatch(timings)
     _check_frame(frame)
     pc = config.perception
     k = frame.intrinsics
     cam = config.camera
-    points_cam, pixels = deproject(frame.depth, k, min_depth=cam.min_depth, max_depth=cam.max_depth)
-    if len(pixels) == 0:
+    valid = valid_depth(frame.depth, k, cam.min_depth, cam.max_depth)
+    if not np.any(valid):
         return []
-    colours = np.asarray(frame.rgb).reshape(-1, 3)[pixels]
-    keep = hsi_mask(colours, limits(pc.background_hsi_min, pc.background_hsi_max))
-    cloud_arm = _to_arm(points_cam, camera_to_arm)
-    # Where each valid pixel sits in the point arrays (-1: no valid depth).
-    where = np.full(k.width * k.height, -1, dtype=np.int64)
-    where[pixels] = np.arange(len(pixels))
+    hsi = rgb_to_packed_hsi(frame.rgb)
+    keep = valid & in_limits(hsi, limits(pc.background_hsi_min, pc.background_hsi_max))
+    clock.lap("hsi")
+    # The obstacle cloud: every background-filtered pixel, straight into the arm frame.
+    cloud, _ = deproject_to(frame.depth, k, camera_to_arm, pixels=np.flatnonzero(keep))
+    clock.lap("deproject")
 
     thresholds = config.roi.thresholds
     if config.roi.scale_with_resolution:
@@ -189,29 +187,37 @@ def perceive(
     erode = cv2.getStructuringElement(
         cv2.MORPH_ELLIPSE, (2 * pc.mask_erode_px + 1, 2 * pc.mask_erode_px + 1)
     )
+    det_impl = detector or make_detector(pc)
+    if isinstance(det_impl, ColourDetector):
+        detections = det_impl.detect(frame, hsi)
+    else:
+        detections = det_impl.detect(frame)
+    clock.lap("detect")
 
-    # Counting is additive: count the whole filtered cloud, then take off the target's own
-    # mask points, instead of building a cloud per target.
-    background_free = cloud_arm[keep]
-    detections = (detector or make_detector(pc)).detect(frame)
-    targets: list[Target] = []
+    arm_to_camera = camera_to_arm.inverse()
+    flat_valid = valid.reshape(-1)
+    flat_keep = keep.reshape(-1)
+    located: list[tuple[Detection, np.ndarray, Box, np.ndarray, int]] = []
     for det in detections:
-        own = where[_grown_pixels(det, OWN_MARGIN_PX, k.width, k.height)]
-        own = own[own >= 0]
+        own = _grown_pixels(det, OWN_MARGIN_PX, k.width, k.height)
         inner = det.mask
         if pc.mask_erode_px > 0:
             inner = cv2.erode(det.mask.astype(np.uint8), erode).astype(bool)
-        inner_idx = where[mask_pixels(inner, det.bbox, k.width)]
-        inner_idx = inner_idx[inner_idx >= 0]
-        if len(inner_idx) < MIN_TARGET_POINTS:
-            inner_idx = own
-        eroded = pc.mask_erode_px if len(inner_idx) < len(own) else 0
-        located = localise(points_cam[inner_idx], pixels[inner_idx], k, camera_to_arm, eroded)
-        if located is None:
-            continue
-        centre, box = located
-        counts = count_blocks(background_free, box.lo, box.hi)
-        counts -= count_blocks(cloud_arm[own[keep[own]]], box.lo, box.hi)
+        inner_px = mask_pixels(inner, det.bbox, k.width)
+        inner_px = inner_px[flat_valid[inner_px]]
+        eroded = pc.mask_erode_px
+        if len(inner_px) < MIN_TARGET_POINTS:
+            inner_px, eroded = own[flat_valid[own]], 0
+        inner_arm, _ = deproject_to(frame.depth, k, camera_to_arm, pixels=inner_px)
+        points_cam = arm_to_camera.apply(inner_arm.astype(np.float64))
+        where = localise(points_cam, inner_px, k, camera_to_arm, eroded)
+        if where is not None:
+            located.append((det, where[0], where[1], own[flat_keep[own]], len(inner_px)))
+    targets: list[Target] = []
+    for det, centre, box, own_px, n_points in located:
+        # Counting is additive: the filtered cloud minus the target's own points.
+        own_arm, _ = deproject_to(frame.depth, k, camera_to_arm, pixels=own_px)
+        counts = count_blocks(cloud, box.lo, box.hi) - count_blocks(own_arm, box.lo, box.hi)
         vs, us = np.nonzero(det.mask)
         targets.append(
             Target(
@@ -221,9 +227,25 @@ def perceive(
                 counts=counts,
                 occupancy=occupancy(counts, thresholds),
                 score=det.score,
-                n_points=len(inner_idx),
+                n_points=n_points,
                 pixel_centre=(float(us.mean() + det.bbox[0]), float(vs.mean() + det.bbox[1])),
                 detection=det,
             )
         )
+    clock.lap("targets")
     return targets
+
+
+class _Stopwatch:
+    """Accumulates step times into a dict (or does nothing without one)."""
+
+    def __init__(self, out: dict[str, float] | None) -> None:
+        self.out = out
+        self.t = time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        if self.out is None:
+            return
+        now = time.perf_counter()
+        self.out[name] = self.out.get(name, 0.0) + now - self.t
+        self.t = now
