@@ -110,45 +110,59 @@ def localise(
 
     * Depth outliers (flying pixels at the silhouette) are dropped (median +/- 4 MAD).
     * The berry's centre lies on the ray through the middle of its silhouette, one radius
-      behind the visible front surface on that ray; the radius is half the silhouette's
-      width (the berry is taken to be round in cross-section).
-    * The box is axis-aligned in the arm frame: the visible extent in ``x`` and ``z``, and
-      as deep (``y``) as it is wide.
+      behind the visible front surface on that ray; the radius is half the lateral spread
+      of its points (the berry is taken to be round in cross-section).
+    * The box is axis-aligned in the arm frame: ``x`` and ``z`` where the silhouette's edge
+      rays cross the upright plane through the centre, and as deep (``y``) as it is wide.
 
     ``erode_px`` is how far (pixels) the mask was eroded: the extents are widened by that
     much again. Returns ``None`` when too few points survive.
     """
     if len(points_cam) < MIN_TARGET_POINTS:
         return None
+    k = intrinsics
     z = points_cam[:, 2].astype(np.float64)
     med = float(np.median(z))
     mad = float(np.median(np.abs(z - med)))
-    keep = np.abs(z - med) <= max(4.0 * 1.4826 * mad, 0.004)
+    v, u = np.divmod(pixels, k.width)
+    keep = np.abs(z - med) <= max(4.0 * 1.4826 * mad, 0.004)  # flying pixels out
     p = points_cam[keep].astype(np.float64)
     if len(p) < MIN_TARGET_POINTS:
         return None
-    k = intrinsics
-    v, u = np.divmod(pixels[keep], k.width)
-    u_lo, u_hi = np.percentile(u, [0.5, 99.5])
-    v_lo, v_hi = np.percentile(v, [0.5, 99.5])
-    ray = np.array([((u_lo + u_hi) / 2 - k.cx) / k.fx, ((v_lo + v_hi) / 2 - k.cy) / k.fy, 1.0])
+    # The silhouette's edges (pixel borders) from every mask pixel, the erosion given back.
+    u_lo, u_hi = u.min() - erode_px - 0.5, u.max() + erode_px + 0.5
+    v_lo, v_hi = v.min() - erode_px - 0.5, v.max() + erode_px + 0.5
+    # The centre ray: through the middle of the silhouette (robust percentiles).
+    uc = float(np.mean(np.percentile(u[keep], [0.5, 99.5])))
+    vc = float(np.mean(np.percentile(v[keep], [0.5, 99.5])))
+    ray = np.array([(uc - k.cx) / k.fx, (vc - k.cy) / k.fy, 1.0])
     ray /= np.linalg.norm(ray)
-
-    arm = camera_to_arm.apply(p)
-    pad = erode_px * med / k.fx
-    x_lo, x_hi = np.percentile(arm[:, 0], [0.5, 99.5])
-    z_lo, z_hi = np.percentile(arm[:, 2], [0.5, 99.5])
-    width = x_hi - x_lo + 2.0 * pad
-    height = z_hi - z_lo + 2.0 * pad
-    radius = max(width / 2.0, 1e-3)
-
-    # The front surface on the centre ray: the range of the points seen close to that ray.
+    # The centre: one radius behind the front surface on the centre ray. The radius is that of
+    # the visible body (its points' lateral spread): a strawberry is widest near the calyx,
+    # and its centre lies lower, where it is narrower than the silhouette's full width.
+    arm_points = camera_to_arm.apply(p)
+    x_lo, x_hi = np.percentile(arm_points[:, 0], [0.5, 99.5])
+    radius = max((x_hi - x_lo) / 2.0 + erode_px * med / k.fx, 1e-3)
     rng = np.linalg.norm(p, axis=1)
     off_ray = np.linalg.norm(p - np.outer(p @ ray, ray), axis=1)
     near = off_ray <= 0.4 * radius
     front = float(np.median(rng[near])) if np.any(near) else float(rng.min())
-    centre = camera_to_arm.apply(ray * (front + radius))
-    return centre, Box.from_centre_size(centre, np.array([width, width, height]))
+    centre_cam = ray * (front + radius)
+    # The box: where the silhouette's edge rays cross the upright plane through the centre
+    # (facing the camera along the arm's y), and as deep as it is wide.
+    centre = camera_to_arm.apply(centre_cam)
+    u_mid, v_mid = (u_lo + u_hi) / 2, (v_lo + v_hi) / 2
+    edges = np.array([[u_lo, v_mid], [u_hi, v_mid], [u_mid, v_lo], [u_mid, v_hi]])
+    rays = np.column_stack([(edges[:, 0] - k.cx) / k.fx, (edges[:, 1] - k.cy) / k.fy, np.ones(4)])
+    d = camera_to_arm.apply_vectors(rays)
+    o = camera_to_arm.translation
+    hits = o + d * ((centre[1] - o[1]) / d[:, 1])[:, None]
+    x_lo, x_hi = sorted(hits[:2, 0])
+    z_lo, z_hi = sorted(hits[2:, 2])
+    half = (x_hi - x_lo) / 2
+    lo = np.array([x_lo, centre[1] - half, z_lo])
+    hi = np.array([x_hi, centre[1] + half, z_hi])
+    return centre, Box(lo, hi)
 
 
 def perceive(
