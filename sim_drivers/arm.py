@@ -80,6 +80,9 @@ class SimArm:
         self.hi = np.array(arm.joint_max)
         self.vmax = np.array(motion.max_joint_velocity)
         self.amax = np.array(motion.max_joint_acceleration)
+        self._alpha_dt = -1.0
+        self._alpha = 0.0
+        self._rest: tuple | None = None  # (q_cmd, q, q_cmd values, dt) at the fixed point
 
     # ----- Arm protocol ---------------------------------------------------------------
 
@@ -168,15 +171,41 @@ class SimArm:
         return self.fk(self.q)
 
     def update(self, dt: float) -> None:
-        """Advance the servos by ``dt`` seconds (called by the robot every physics step)."""
+        """Advance the servos by ``dt`` seconds (called by the robot every physics step).
+
+        Once the lag has converged to its floating-point fixed point (a step leaves ``q``
+        unchanged) and the setpoint has not changed, later steps would compute the same
+        numbers again, so they are skipped (``q`` and ``qd`` keep their values)."""
         self._poll_fault()
         if not self.enabled:
             self.qd = np.zeros(3)
+            self._rest = None
             return
-        alpha = 1.0 - math.exp(-dt / self.servo.time_constant)
-        new = self.q + alpha * (self.q_cmd - self.q)
-        self.qd = (new - self.q) / dt
+        q_cmd = self.q_cmd
+        if self._rest is not None and self._rest[0] is q_cmd and self._rest[1] is self.q \
+                and self._rest[2] == q_cmd.tolist() and self._rest[3] == dt:
+            return
+        if dt != self._alpha_dt:
+            self._alpha = 1.0 - math.exp(-dt / self.servo.time_constant)
+            self._alpha_dt = dt
+        q = self.q
+        new = q + self._alpha * (q_cmd - q)
+        self.qd = (new - q) / dt
+        if new.tolist() == q.tolist():
+            self._rest = (q_cmd, q, q_cmd.tolist(), dt)  # fixed point: keep q itself
+            return
+        self._rest = None
         self.q = new
+
+    @property
+    def at_rest(self) -> bool:
+        """Whether the servos are at their fixed point (or disabled): further physics steps
+        leave ``q`` and ``qd`` unchanged until a new setpoint, fault or enable."""
+        if not self.enabled:
+            return not self.qd.any()
+        r = self._rest
+        return (r is not None and r[0] is self.q_cmd and r[1] is self.q
+                and r[2] == self.q_cmd.tolist())
 
     # ----- internals ------------------------------------------------------------------
 
@@ -203,6 +232,13 @@ class SimArm:
         ptol = self.servo.position_tolerance
         if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v)) and np.all(np.isfinite(a))):
             return "non_finite_setpoint"
+        # the usual case first, all joints at once; a violation is named by the loop below
+        # (which checks in the documented order)
+        vlim = self.vmax * (1 + tol)
+        if (np.all(p >= self.lo - ptol) and np.all(p <= self.hi + ptol)
+                and np.all(np.abs(v) <= vlim) and np.all(np.abs(a) <= self.amax * (1 + tol))
+                and np.all(np.abs(p - self.q_cmd) / self.period <= vlim * 1.5)):
+            return None
         for i in range(3):
             if p[i] < self.lo[i] - ptol or p[i] > self.hi[i] + ptol:
                 return f"joint_limit_q{i + 1}"

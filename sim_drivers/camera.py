@@ -16,6 +16,11 @@ the D435-like pinhole model (``CameraConfig``) from the camera's fixed pose
 
 Noise is drawn from a seeded ``numpy`` Generator: the same seed and the same sequence of
 captures over the same states give the same frames.
+
+Speed (see :meth:`SimCamera.render`): the bench alone is rendered once; a frame casts rays
+only where a moving mesh can be (its parts' projected pixel boxes) and takes the rest from
+that bench frame, which gives the same frames as casting everything
+(``tests/test_sim_camera.py`` compares the two bit for bit).
 """
 
 from __future__ import annotations
@@ -52,6 +57,7 @@ COLOURS: dict[str, tuple[float, float, float]] = {
 SPECULAR = {"ripe": 0.35, "white": 0.2, "green": 0.2, "table": 0.3, "tube": 0.25,
             "gripper": 0.2}
 BACKGROUND = np.array([32, 32, 36], dtype=np.uint8)  # the robot's dark enclosure
+_RGB = np.dtype("V3")  # one pixel's three bytes, to gather and scatter colours at once
 
 
 @dataclass
@@ -127,6 +133,10 @@ class SimCamera:
             [np.full(len(p.tris), SPECULAR.get(p.material, 0.05), np.float32) for p in all_parts]
         )
         self._n_static_tris = len(self._static_tris)
+        self._eye = self.camera_to_arm.translation.astype(np.float32)
+        self._eye64 = np.asarray(self.camera_to_arm.translation, dtype=np.float64)
+        self._rot64 = np.asarray(self.camera_to_arm.rotation, dtype=np.float64)
+        self._prepare_static()
 
     # ----- Camera protocol ------------------------------------------------------------
 
@@ -275,35 +285,289 @@ class SimCamera:
         """Cast the rays at the current state: ``rgb`` (H, W, 3) uint8, ``depth`` (H, W)
         float32 metres with noise, ``true_depth`` without noise, ``instance`` (H, W) int32.
 
-        Two things keep this fast on a CPU. The table's front face is a plane seen from a
+        Three things keep this fast on a CPU. The table's front face is a plane seen from a
         fixed camera, so its depth and shaded colour per pixel are computed once; rays
         only need Embree for the other objects and fall back to the face when they miss.
-        And sampling is adaptive: one ray per 2x2 pixel block first; blocks whose four
+        Sampling is adaptive: one ray per 2x2 pixel block first; blocks whose four
         neighbours see another object (silhouettes) or a grazing surface are
         cast again at full resolution, and the other pixels of a block get the exact depth
-        of the block's triangle plane along their own rays.
+        of the block's triangle plane along their own rays. And the static bench is
+        rendered once by the same algorithm (:meth:`_prepare_static`): a frame recasts
+        only the blocks a moving object can reach (:meth:`_dynamic_blocks`) and the
+        neighbours whose silhouette test reads them; every other block is the bench
+        frame's, which is what casting its rays again would give (they cannot hit a
+        moving triangle). Poses unchanged since the last frame reuse its hits.
         """
         dyn = self._dynamic_vertices().astype(np.float32)
+        cached = self._last_hits
+        if cached is not None and np.array_equal(cached[0], dyn):
+            hits = cached[1]
+        else:
+            hits = self._hits(dyn, everywhere=False)
+            self._last_hits = (dyn, hits)
+        return self._compose(*hits)
+
+    def _render_reference(self) -> dict[str, np.ndarray]:
+        """:meth:`render` without the static-bench shortcut: every block is cast against
+        the whole scene (the straightforward algorithm, for tests)."""
+        dyn = self._dynamic_vertices().astype(np.float32)
+        return self._compose(*self._hits(dyn, everywhere=True))
+
+    # ----- rendering internals ----------------------------------------------------------
+
+    def _scene(self, dyn: np.ndarray | None) -> o3d.t.geometry.RaycastingScene:
+        """The ray-casting scene of the bench and (unless None) the moving meshes at
+        ``dyn``. (All of them: leaving out the few parts out of view would change the BVH
+        and with it which of two triangles sharing an edge a ray there reports.)"""
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(o3d.core.Tensor(self._static_verts),
                             o3d.core.Tensor(self._static_tris))
-        scene.add_triangles(o3d.core.Tensor(dyn), o3d.core.Tensor(self._dyn_tris))
-        t_hit, tri = self._cast_adaptive(scene)
-        _h, _w = t_hit.shape
-        miss = tri < 0
+        if dyn is not None:
+            scene.add_triangles(o3d.core.Tensor(dyn), o3d.core.Tensor(self._dyn_tris))
+        return scene
+
+    def _prepare_static(self) -> None:
+        """Per-pixel data of the fixed camera, and the frame of the static bench alone
+        (table, tubes, truss bases and the analytic face) by the same adaptive algorithm,
+        which every frame starts from."""
+        c = self.config
+        h, w = c.height, c.width
+        hc, wc = h // 2, w // 2
+        self._hc, self._wc = hc, wc
+        self._coarse_flat = self._coarse_rays.reshape(-1, 6)
+        self._rays_flat = self._rays_np.reshape(-1, 6)
+        self._sub_dirs_flat = [d.reshape(-1, 3) for d in self._sub_dirs]
+        self._graze = (0.15 * self._sub_norm[0]).ravel()
+        # pixels outside the 2x2 blocks (odd sizes) are cast one by one every frame
+        extra = np.ones((h, w), bool)
+        extra[:2 * hc, :2 * wc] = False
+        self._extra_pix = np.flatnonzero(extra)
+        # lookup tables indexed by triangle, or by n_tris + pixel for a miss (the face
+        # where it is in view, else the background)
         n_tris = len(self._tri_instance)
-        # misses: the table face where it is in view, else the background
-        tri = np.where(miss, self._face_tri + n_tris, tri)
-        t_hit = np.where(miss, self._face_depth, t_hit)
-        colour = np.concatenate([self._tri_rgb(dyn), self._face_rgb, BACKGROUND[None]])
-        rgb = colour[tri]
-        inst_table = np.concatenate([self._tri_instance, self._face_instance,
-                                     np.zeros(1, np.int32)])
-        instance = inst_table[tri]
-        valid = instance != 0
-        true_depth = np.where(valid, t_hit, 0.0).astype(np.float32)
-        depth = self._noisy_depth(true_depth, valid)
-        return {"rgb": rgb, "depth": depth, "true_depth": true_depth, "instance": instance}
+        n_static = self._n_static_tris
+        miss_rgb = np.where(self._face_ok.reshape(-1, 1), self._face_rgb, BACKGROUND[None])
+        self._rgb_table = np.empty((n_tris + h * w, 3), np.uint8)
+        self._rgb_table[n_tris:] = miss_rgb
+        self._rgb_table[:n_static] = _shade(
+            self._static_verts, self._static_tris, self._tri_colour[:n_static],
+            self._tri_spec[:n_static], self._eye)
+        self._rgb_table_v = self._rgb_table.view(_RGB).ravel()
+        self._inst_table = np.concatenate([self._tri_instance, self._face_instance])
+        self._miss_depth = self._face_depth.ravel()
+        self._last_hits = None
+        self._s: dict[str, np.ndarray] | None = None
+        scene = self._scene(None)
+        blocks = np.arange(hc * wc)
+        t0, tri0, nd = self._coarse_hits(scene, blocks)
+        # every pixel's own ray against the bench (what a silhouette block far from any
+        # moving object casts)
+        t_px, tri_px, _ = self._cast(scene, self._rays_flat)
+        st = {"t0": t0, "tri0": tri0, "nd": nd,
+              "inst0": self._instance_of(tri0).reshape(hc, wc),
+              "t_px": t_px, "tri_px": tri_px.astype(np.int32)}
+        pix, t_p, tri_p = self._block_pixels(scene, blocks, None, t0, tri0, nd,
+                                             st["inst0"])
+        if len(self._extra_pix):
+            te, trie, _ = self._cast(scene, self._rays_flat[self._extra_pix])
+            pix = np.concatenate([pix, self._extra_pix])
+            t_p = np.concatenate([t_p, te])
+            tri_p = np.concatenate([tri_p, trie.astype(np.int32)])
+        self._s = st
+        frame = self._compose(pix, t_p, tri_p, None, None, noise=False)
+        n = self.params.depth_noise
+        td = frame["true_depth"]
+        st.update(rgb=frame["rgb"], instance=frame["instance"], true_depth=td,
+                  sigma=n.sigma0 + n.k * td * td, edge=_depth_edges(td, n.edge_jump))
+
+    def _instance_of(self, tri: np.ndarray) -> np.ndarray:
+        return np.where(tri >= 0, self._tri_instance[np.maximum(tri, 0)], -1)
+
+    def _coarse_hits(self, scene: o3d.t.geometry.RaycastingScene, blocks: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(t, triangle or -1, normal . sub-pixel direction for the 4 sub-pixels) of the
+        coarse rays of ``blocks`` (flat coarse indices)."""
+        t, tri, nrm = self._cast(scene, np.take(self._coarse_flat, blocks, axis=0))
+        nd = np.empty((4, len(blocks)), np.float32)
+        for k in range(4):
+            nd[k] = np.einsum("nk,nk->n", nrm, np.take(self._sub_dirs_flat[k], blocks, axis=0))
+        return t, tri.astype(np.int32), nd
+
+    def _dynamic_blocks(self, dyn: np.ndarray) -> np.ndarray:
+        """Coarse blocks (H/2, W/2) with a pixel whose ray may hit a moving triangle: the
+        pixel box of each part's projected vertices (a triangle's image lies inside its
+        vertices' hull) plus 2 px; everything when a part reaches behind the camera."""
+        hc, wc = self._hc, self._wc
+        mask = np.zeros((hc, wc), bool)
+        if len(dyn) == 0:
+            return mask
+        cam = (dyn.astype(np.float64) - self._eye64) @ self._rot64
+        z = cam[:, 2]
+        off = self._dyn_vert_off[:-1]
+        zmin = np.minimum.reduceat(z, off)
+        zmax = np.maximum.reduceat(z, off)
+        if np.any((zmax > 0.0) & (zmin <= 1e-4)):
+            mask[:] = True
+            return mask
+        k = self._intrinsics
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = cam[:, 0] / z * k.fx + k.cx
+            v = cam[:, 1] / z * k.fy + k.cy
+        margin = 2.0
+        u0 = np.floor(np.minimum.reduceat(u, off) - margin)
+        u1 = np.ceil(np.maximum.reduceat(u, off) + margin)
+        v0 = np.floor(np.minimum.reduceat(v, off) - margin)
+        v1 = np.ceil(np.maximum.reduceat(v, off) + margin)
+        w, h = k.width, k.height
+        keep = (zmax > 0.0) & (u1 >= 0) & (v1 >= 0) & (u0 <= w - 1) & (v0 <= h - 1)
+        # pixel range -> block range (block j holds pixels 2j, 2j + 1)
+        j0 = (np.clip(u0[keep], 0, w - 1) // 2).astype(np.int64)
+        j1 = (np.clip(u1[keep], 0, w - 1) // 2).astype(np.int64) + 1
+        i0 = (np.clip(v0[keep], 0, h - 1) // 2).astype(np.int64)
+        i1 = (np.clip(v1[keep], 0, h - 1) // 2).astype(np.int64) + 1
+        for a, b, c, d in zip(i0.tolist(), i1.tolist(), j0.tolist(), j1.tolist(),
+                              strict=True):
+            mask[a:b, c:d] = True
+        return mask
+
+    def _hits(self, dyn: np.ndarray, everywhere: bool):
+        """(pixels, t, triangle or -1, this frame's triangle colours, region) of the
+        pixels this frame computes (all of them when ``everywhere``; else those of the
+        blocks near moving objects, inside the pixel box ``region``)."""
+        hc, wc = self._hc, self._wc
+        st = self._s
+        assert st is not None
+        if everywhere:
+            scene = self._scene(dyn)
+            blocks = np.arange(hc * wc)
+            in_d = None
+            t0, tri0, nd = self._coarse_hits(scene, blocks)
+            inst_map = self._instance_of(tri0).reshape(hc, wc)
+        else:
+            d = self._dynamic_blocks(dyn)
+            scene = self._scene(dyn)
+            a = d.copy()  # and their 4-neighbours, whose silhouette test reads them
+            a[1:] |= d[:-1]
+            a[:-1] |= d[1:]
+            a[:, 1:] |= d[:, :-1]
+            a[:, :-1] |= d[:, 1:]
+            blocks = np.flatnonzero(a)
+            in_d = d.ravel()[blocks]
+            fresh = np.flatnonzero(in_d)
+            t0 = st["t0"][blocks]
+            tri0 = st["tri0"][blocks]
+            nd = np.take(st["nd"], blocks, axis=1)
+            inst_map = st["inst0"].copy()
+            if len(fresh):
+                cast = blocks[fresh]
+                tf, trif, ndf = self._coarse_hits(scene, cast)
+                t0[fresh] = tf
+                tri0[fresh] = trif
+                nd[:, fresh] = ndf
+                inst_map.ravel()[cast] = self._instance_of(trif)
+        pix, t_p, tri_p = self._block_pixels(scene, blocks, in_d, t0, tri0, nd,
+                                             inst_map)
+        region: tuple[int, int, int, int] | None = None  # None: pix is every pixel
+        if len(self._extra_pix):
+            te, trie, _ = self._cast(scene, self._rays_flat[self._extra_pix])
+            pix = np.concatenate([pix, self._extra_pix])
+            t_p = np.concatenate([t_p, te])
+            tri_p = np.concatenate([tri_p, trie.astype(np.int32)])
+            if not everywhere:
+                region = (0, self.config.height, 0, self.config.width)
+        elif not everywhere:
+            if len(blocks):
+                by, bx = blocks // wc, blocks % wc
+                region = (2 * int(by.min()), 2 * int(by.max()) + 2,
+                          2 * int(bx.min()), 2 * int(bx.max()) + 2)
+            else:
+                region = (0, 0, 0, 0)
+        n = self._n_static_tris
+        dyn_rgb = _shade(dyn, self._dyn_tris, self._tri_colour[n:], self._tri_spec[n:],
+                         self._eye)
+        return pix, t_p, tri_p, dyn_rgb, region
+
+    def _compose(self, pix: np.ndarray, t_p: np.ndarray, tri_p: np.ndarray,
+                 dyn_rgb: np.ndarray | None, region: tuple[int, int, int, int] | None,
+                 noise: bool = True) -> dict[str, np.ndarray]:
+        """The frame from the hits of ``pix``: shading, instance ids, true depth (the face
+        where a ray missed), then the noise model. Outside ``region`` (when given) it is
+        the static frame; with ``region`` None ``pix`` covers every pixel."""
+        h, w = self.config.height, self.config.width
+        n_tris = len(self._tri_instance)
+        if dyn_rgb is not None:
+            self._rgb_table[self._n_static_tris:n_tris] = dyn_rgb
+        miss = tri_p < 0
+        idx = np.where(miss, pix + n_tris, tri_p)
+        inst = np.take(self._inst_table, idx)
+        t_p = np.where(miss, np.take(self._miss_depth, pix), t_p)
+        t_p = np.where(inst != 0, t_p, 0.0).astype(np.float32)
+        st = self._s
+        if region is None or st is None:
+            rgb = np.empty((h, w, 3), np.uint8)
+            instance = np.empty((h, w), np.int32)
+            true_depth = np.empty((h, w), np.float32)
+        else:
+            rgb, instance = st["rgb"].copy(), st["instance"].copy()
+            true_depth = st["true_depth"].copy()
+        rgb.reshape(-1, 3).view(_RGB).ravel()[pix] = np.take(self._rgb_table_v, idx)
+        instance.reshape(-1)[pix] = inst
+        true_depth.reshape(-1)[pix] = t_p
+        out = {"rgb": rgb, "true_depth": true_depth, "instance": instance}
+        if noise:
+            out["depth"] = self._noisy_depth(true_depth, instance != 0, region)
+        return out
+
+    def _block_pixels(self, scene: o3d.t.geometry.RaycastingScene, blocks: np.ndarray,
+                      in_d: np.ndarray | None, t0: np.ndarray, tri0: np.ndarray,
+                      nd: np.ndarray, inst_map: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The four pixels of each of ``blocks`` from its coarse hit: (flat pixel indices,
+        t, triangle or -1). Silhouette and grazing blocks cast their other three pixels
+        (those not in ``in_d``, out of reach of moving objects, take the bench's hits of
+        those rays); the others extrapolate the coarse triangle's plane along each
+        pixel's ray."""
+        hc, wc = self._hc, self._wc
+        w = self.config.width
+        by, bx = np.divmod(blocks, wc)
+        flat = inst_map.ravel()
+        c = np.take(flat, blocks)
+        edge = np.take(flat, np.where(by > 0, blocks - wc, blocks)) != c
+        edge |= np.take(flat, np.where(by < hc - 1, blocks + wc, blocks)) != c
+        edge |= np.take(flat, np.where(bx > 0, blocks - 1, blocks)) != c
+        edge |= np.take(flat, np.where(bx < wc - 1, blocks + 1, blocks)) != c
+        hit = tri0 >= 0
+        nd0 = nd[0]
+        edge |= (np.abs(nd0) < self._graze[blocks]) & hit
+        ts = [t0]
+        for k in (1, 2, 3):
+            ndk = nd[k].copy()
+            ndk[ndk == 0] = 1.0
+            ts.append(np.where(hit, t0 * nd0 / ndk, 0.0).astype(np.float32))
+        tris = [tri0, tri0.copy(), tri0.copy(), tri0.copy()]
+        p00 = 2 * by * w + 2 * bx
+        subs = (p00 + 1, p00 + w, p00 + w + 1)
+        if in_d is None:
+            e_cast, e_bench = np.flatnonzero(edge), np.zeros(0, np.int64)
+        else:
+            e_cast, e_bench = np.flatnonzero(edge & in_d), np.flatnonzero(edge & ~in_d)
+        if len(e_cast):
+            pix_e = np.concatenate([sub[e_cast] for sub in subs])
+            te, trie, _ = self._cast(scene, np.take(self._rays_flat, pix_e, axis=0))
+            te = te.reshape(3, -1)
+            trie = trie.astype(np.int32).reshape(3, -1)
+            for k in (1, 2, 3):
+                ts[k][e_cast] = te[k - 1]
+                tris[k][e_cast] = trie[k - 1]
+        if len(e_bench):
+            st = self._s
+            assert st is not None
+            for k in (1, 2, 3):
+                pe = subs[k - 1][e_bench]
+                ts[k][e_bench] = np.take(st["t_px"], pe)
+                tris[k][e_bench] = np.take(st["tri_px"], pe)
+        pix = np.concatenate((p00, *subs))
+        return pix, np.concatenate(ts), np.concatenate(tris)
 
     def _cast(self, scene: o3d.t.geometry.RaycastingScene, rays: np.ndarray
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -315,47 +579,6 @@ class SimCamera:
         ok = np.isfinite(t)
         tri = np.where(ok, prim + np.where(gid == 1, self._n_static_tris, 0), -1)
         return np.where(ok, t, 0.0).astype(np.float32), tri, hit["primitive_normals"].numpy()
-
-    def _cast_adaptive(self, scene: o3d.t.geometry.RaycastingScene
-                       ) -> tuple[np.ndarray, np.ndarray]:
-        h, w = self.config.height, self.config.width
-        hc, wc = h // 2, w // 2
-        t0, tri0, n0 = self._cast(scene, self._coarse_rays)
-        inst = np.where(tri0 >= 0, self._tri_instance[np.maximum(tri0, 0)], -1)
-        pad = np.pad(inst, 1, mode="edge")
-        edge = np.zeros((hc, wc), dtype=bool)
-        for dy, dx in ((0, 1), (2, 1), (1, 0), (1, 2)):
-            edge |= pad[dy:dy + hc, dx:dx + wc] != inst
-        hit0 = tri0 >= 0
-        nd0 = np.einsum("hwk,hwk->hw", n0, self._sub_dirs[0])
-        edge |= (np.abs(nd0) < 0.15 * self._sub_norm[0]) & hit0
-        t_full = np.zeros((hc, 2, wc, 2), np.float32)
-        tri_full = np.empty((hc, 2, wc, 2), np.int64)
-        tri_full[:] = tri0[:, None, :, None]
-        t_full[:, 0, :, 0] = t0
-        for k, (sy, sx) in enumerate(((0, 1), (1, 0), (1, 1)), start=1):
-            nd = np.einsum("hwk,hwk->hw", n0, self._sub_dirs[k])
-            nd[nd == 0] = 1.0
-            t_full[:, sy, :, sx] = np.where(hit0, t0 * nd0 / nd, 0.0)
-        t_full = t_full.reshape(2 * hc, 2 * wc)
-        tri_full = tri_full.reshape(2 * hc, 2 * wc)
-        if h > 2 * hc or w > 2 * wc:
-            t_full = np.pad(t_full, ((0, h - 2 * hc), (0, w - 2 * wc)))
-            tri_full = np.pad(tri_full, ((0, h - 2 * hc), (0, w - 2 * wc)), constant_values=-1)
-            edge_px = np.zeros((h, w), bool)
-            edge_px[2 * hc:, :] = True
-            edge_px[:, 2 * wc:] = True
-        ey, ex = np.nonzero(edge)
-        ys = (2 * ey[:, None] + np.array([0, 1, 1])).ravel()
-        xs = (2 * ex[:, None] + np.array([1, 0, 1])).ravel()
-        if h > 2 * hc or w > 2 * wc:
-            oy, ox = np.nonzero(edge_px)
-            ys, xs = np.concatenate([ys, oy]), np.concatenate([xs, ox])
-        if len(ys):
-            te, trie, _ = self._cast(scene, self._rays_np[ys, xs])
-            t_full[ys, xs] = te
-            tri_full[ys, xs] = trie
-        return t_full, tri_full
 
     def _prepare_face(self) -> None:
         """Depth, shaded colour and instance id of the table's front face per pixel."""
@@ -378,41 +601,42 @@ class SimCamera:
                + (SPECULAR["table"] * cosang**24)[..., None])
         self._face_rgb = (np.clip(col, 0, 1) * 255 + 0.5).astype(np.uint8).reshape(-1, 3)
         self._face_instance = np.where(ok, ID_TABLE, 0).astype(np.int32).ravel()
-        h, w = ok.shape
-        flat = np.arange(h * w, dtype=np.int64).reshape(h, w)
-        self._face_tri = np.where(ok, flat, h * w)  # offset by the triangle count per frame
 
     def _tri_rgb(self, dyn_verts: np.ndarray) -> np.ndarray:
-        """Per-triangle shaded colour (uint8) for this frame: ambient + Lambert +
-        Blinn-Phong highlight under a headlight at the camera, using each triangle's
-        normal and the view direction to its centroid."""
-        v = np.concatenate([self._static_verts, dyn_verts])
-        f = np.concatenate([self._static_tris, self._dyn_tris + len(self._static_verts)])
-        a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-        n = np.cross(b - a, c - a)
-        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-        view = (a + b + c) / 3.0 - self.camera_to_arm.translation.astype(np.float32)
-        view /= np.maximum(np.linalg.norm(view, axis=1, keepdims=True), 1e-12)
-        cosang = np.abs(np.einsum("nk,nk->n", n, view))
-        light = 0.28 + 0.72 * cosang
-        out = self._tri_colour * light[:, None] + (self._tri_spec * cosang**24)[:, None]
-        return (np.clip(out, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+        """Per-triangle shaded colour (uint8) of every triangle (static, then moving) for
+        this frame (see :func:`_shade`)."""
+        n = self._n_static_tris
+        return np.concatenate([self._rgb_table[:n], _shade(
+            dyn_verts, self._dyn_tris, self._tri_colour[n:], self._tri_spec[n:], self._eye)])
 
-    def _noisy_depth(self, depth: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    def _noisy_depth(self, depth: np.ndarray, valid: np.ndarray,
+                     region: tuple[int, int, int, int] | None = None) -> np.ndarray:
+        """Depth with the noise model. ``region`` (r0, r1, c0, c1): outside this pixel box
+        ``depth`` is the static frame's, whose noise scale and depth edges are reused."""
         n = self.params.depth_noise
         c = self.config
         h, w = depth.shape
         off = int(self._rng.integers(0, 65536))
         noise = self._noise_bank[off: off + h * w].reshape(h, w)
-        out = depth + (n.sigma0 + n.k * depth * depth) * noise
-        # depth edges: compare each pixel with its right and lower neighbours
-        jump_x = np.abs(np.diff(depth, axis=1)) > n.edge_jump
-        jump_y = np.abs(np.diff(depth, axis=0)) > n.edge_jump
-        edge = np.zeros_like(valid)
-        edge[:, :-1] |= jump_x
-        edge[:, 1:] |= jump_x
-        edge[:-1, :] |= jump_y
-        edge[1:, :] |= jump_y
+        st = self._s
+        if region is None or st is None:
+            out = (n.sigma0 + n.k * depth * depth) * noise
+            edge = _depth_edges(depth, n.edge_jump)
+        else:
+            r0, r1, c0, c1 = region
+            out = st["sigma"] * noise
+            win = depth[r0:r1, c0:c1]
+            out[r0:r1, c0:c1] = (n.sigma0 + n.k * win * win) * noise[r0:r1, c0:c1]
+            edge = st["edge"].copy()
+            if r1 > r0 and c1 > c0:
+                # edges can change one pixel around the box; their test reads one more
+                a0, a1 = max(r0 - 2, 0), min(r1 + 2, h)
+                b0, b1 = max(c0 - 2, 0), min(c1 + 2, w)
+                e0, e1 = max(r0 - 1, 0), min(r1 + 1, h)
+                f0, f1 = max(c0 - 1, 0), min(c1 + 1, w)
+                sub = _depth_edges(depth[a0:a1, b0:b1], n.edge_jump)
+                edge[e0:e1, f0:f1] = sub[e0 - a0:e1 - a0, f0 - b0:f1 - b0]
+        out += depth
         ys, xs = np.nonzero(edge)
         if len(ys):
             r = self._rng.random(len(ys))
@@ -423,8 +647,42 @@ class SimCamera:
             nb = depth[np.minimum(yf + 1, h - 1), np.minimum(xf + 1, w - 1)]
             mix = self._rng.random(len(yf)).astype(np.float32)
             out[yf, xf] = out[yf, xf] * (1 - mix) + nb * mix
-        out[~valid | (out < c.min_depth) | (out > c.max_depth)] = 0.0
-        return out.astype(np.float32)
+        bad = out < c.min_depth
+        bad |= out > c.max_depth
+        bad |= ~valid
+        np.copyto(out, 0.0, where=bad)
+        return out.astype(np.float32, copy=False)
+
+
+def _depth_edges(depth: np.ndarray, jump: float) -> np.ndarray:
+    """Pixels with a right/left/lower/upper neighbour more than ``jump`` away in depth."""
+    dx = np.subtract(depth[:, 1:], depth[:, :-1])
+    jump_x = np.abs(dx, out=dx) > jump
+    dy = np.subtract(depth[1:], depth[:-1])
+    jump_y = np.abs(dy, out=dy) > jump
+    edge = np.zeros(depth.shape, bool)
+    edge[:, :-1] = jump_x
+    edge[:, 1:] |= jump_x
+    edge[:-1, :] |= jump_y
+    edge[1:, :] |= jump_y
+    return edge
+
+
+def _shade(verts: np.ndarray, tris: np.ndarray, colour: np.ndarray, spec: np.ndarray,
+           eye: np.ndarray) -> np.ndarray:
+    """Per-triangle shaded colour (uint8): ambient + Lambert + Blinn-Phong highlight under
+    a headlight at the camera (``eye``), using each triangle's normal and the view
+    direction to its centroid."""
+    f = tris.astype(np.int64)
+    a, b, c = verts[f[:, 0]], verts[f[:, 1]], verts[f[:, 2]]
+    n = np.cross(b - a, c - a)
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    view = (a + b + c) / 3.0 - eye
+    view /= np.maximum(np.linalg.norm(view, axis=1, keepdims=True), 1e-12)
+    cosang = np.abs(np.einsum("nk,nk->n", n, view))
+    light = 0.28 + 0.72 * cosang
+    out = colour * light[:, None] + (spec * cosang**24)[:, None]
+    return (np.clip(out, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
 
 def _const(body: int) -> Callable[[], int]:

@@ -60,6 +60,9 @@ class SimGripper:
         self._cut_left = 0.0
         self.cut_log: list[tuple[float, tuple[int, ...]]] = []  # (time, berry ids) per cut
         self.blocked = np.zeros(geometry.finger_count, dtype=bool)
+        self._still: np.ndarray | None = None  # ``opening`` once later steps leave it as is
+        # a stall threshold that zero force/penetration already reaches: never skip a step
+        self._stall_at_zero = geometry.stall_force <= 0 or geometry.stall_penetration < 0
 
     # ----- Gripper protocol -----------------------------------------------------------
 
@@ -67,11 +70,13 @@ class SimGripper:
         self.target = 1.0
         self._delay = self.faults.gripper_delay
         self.blocked[:] = False
+        self._still = None
 
     def close(self) -> None:
         self.target = 0.0
         self._delay = self.faults.gripper_delay
         self.blocked[:] = False
+        self._still = None
 
     def cut(self) -> None:
         if self.cutter is CutterState.CUTTING:
@@ -96,7 +101,7 @@ class SimGripper:
         """Advance fingers and cutter by ``dt`` seconds (called every physics step)."""
         if self._delay > 0:
             self._delay -= dt
-        else:
+        elif self.opening is not self._still or self._feels_force():
             self._move_fingers(dt)
         if self.cutter is CutterState.CUTTING:
             self._cut_left -= dt
@@ -104,17 +109,42 @@ class SimGripper:
                 self._finish_cut()
         # the robot places the gripper body (tool pose and these finger angles) next
 
+    @property
+    def fingers_still(self) -> bool:
+        """Whether further steps leave the fingers where they are until a new command or a
+        finger contact (all open, or every finger closed or stalled), with no command delay
+        or cut pending."""
+        return (self.opening is self._still and self._delay <= 0
+                and self.cutter is not CutterState.CUTTING and not self._feels_force())
+
+    def _feels_force(self) -> bool:
+        """Closing with a finger contact in the last step (which may stall a finger)."""
+        return self.target <= 0.5 and (self.world._finger_dirty or self._stall_at_zero)
+
     def _move_fingers(self, dt: float) -> None:
+        """One step of the finger sweep. When the fingers are fully open (opening) or every
+        finger is closed or stalled with no contact force on it (closing), later steps
+        would not change them: ``self._still`` then marks ``opening`` as settled so those
+        steps are skipped; a contact force (closing) or a new command clears it."""
         if self.target > 0.5:
-            self.opening = np.minimum(1.0, self.opening + dt / self.config.open_time_s)
+            new = np.minimum(1.0, self.opening + dt / self.config.open_time_s)
+            self.opening = new
+            if new.min() >= 1.0:
+                self._still = new
             return
         force = self.world.finger_force
         depth = self.world.finger_penetration
+        g = self.geometry
+        moving = False
         for k in range(len(self.opening)):
-            if force[k] >= self.geometry.stall_force or depth[k] > self.geometry.stall_penetration:
+            if force[k] >= g.stall_force or depth[k] > g.stall_penetration:
                 self.blocked[k] = True
             if not self.blocked[k]:
                 self.opening[k] = max(0.0, self.opening[k] - dt / self.config.close_time_s)
+                if self.opening[k] > 0.0:
+                    moving = True
+        if not moving:
+            self._still = self.opening
 
     def cutter_centre(self) -> np.ndarray:
         """Centre of the cutter slot [m] (arm frame)."""

@@ -14,12 +14,16 @@ has settled):
   setpoint costs nothing, so streaming at the control rate is not slowed down.
 
 Each physics step (``PhysicsParams.timestep``) first moves the servos and the fingers, then
-places the gripper body at ``fk(q)``, then steps MuJoCo.
+places the gripper body at ``fk(q)``, then steps MuJoCo. (Stretches in which the gripper
+provably touches nothing and the servos have settled run as one MuJoCo batch with the same
+result; see :meth:`SimRobot.advance`.)
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+import numpy as np
 
 from harvester.config import Config
 from harvester.geometry import Transform
@@ -80,6 +84,9 @@ class SimRobot:
                     params)
         holder["robot"] = robot
         robot._reads_since_advance = 0
+        robot._quiet_wait = 0
+        robot._fk_q = None
+        robot._fk_tool = (0.0, 0.0, 0.0)
         robot._place_gripper()
         world.contacts.hits.clear()
         return robot
@@ -107,19 +114,77 @@ class SimRobot:
         self.arm.home()
 
     def advance(self, dt: float) -> None:
-        """Advance the whole simulation by ``dt`` seconds (whole physics steps)."""
-        step = self.world.model.opt.timestep
-        for _ in range(max(0, round(dt / step))):
-            self.arm.update(step)
-            self.gripper.update(step)
+        """Advance the whole simulation by ``dt`` seconds (whole physics steps).
+
+        Every step moves the servos and fingers, places the gripper and steps MuJoCo, as
+        the module docstring says. Stretches where that per-step work provably changes
+        nothing for the physics are run as one ``mj_step(..., nstep=k)`` batch instead
+        (see :meth:`World.quiet_steps`): the fingers are still, no cut, command delay or
+        timed fault is pending, the servos have settled to within 1 um of their setpoint,
+        and no gripper geom can come into contact during the batch. The servos still take
+        their ``k`` steps (same numbers), the gripper is placed at their final pose, and
+        the contact log of those steps is empty, exactly as stepping one by one gives;
+        that the gripper was not moved by those last sub-micrometre amounts during the
+        batch cannot matter, as it touches nothing (a kinematic body acts on the others
+        only through contacts). The per-step update rate of every quantity read outside
+        the physics (servos, fingers, cutter, faults, contact log) is unchanged."""
+        world = self.world
+        step = world.model.opt.timestep
+        n = max(0, round(dt / step))
+        arm, gripper = self.arm, self.gripper
+        i = 0
+        while i < n:
+            if self._quiet_wait > 0:
+                self._quiet_wait -= 1
+            elif gripper.fingers_still and self._faults_quiet():
+                drift = self._servo_drift()
+                if drift is not None:
+                    k = world.quiet_steps(n - i, drift)
+                    if k > 0:
+                        for _ in range(k):  # the servos' own steps (no-ops once at rest)
+                            arm.update(step)
+                        self._place_gripper()
+                        i += k
+                        continue
+                self._quiet_wait = 10  # moving, or near an object: look again later
+            arm.update(step)
+            gripper.update(step)
             self._place_gripper()
-            self.world.step(1)
+            world.step(1)
+            i += 1
         self._reads_since_advance = 0
 
+    def _servo_drift(self) -> float | None:
+        """Bound [m] on how far the tool can still move while the servos settle on the
+        current setpoint (the first-order lag never overshoots), if that is below 1 um;
+        else None."""
+        arm = self.arm
+        if arm.at_rest:
+            return 0.0
+        if not arm.enabled:
+            return None
+        gap = float(np.max(np.abs(arm.q_cmd - arm.q)))
+        lever = 1.0 + 2.0 * (self.config.arm.l1 + self.config.arm.l2)  # m per rad (or m)
+        return lever * gap if lever * gap < 1e-6 else None
+
+    def _faults_quiet(self) -> bool:
+        f = self.faults
+        return f.arm_fault is None and f.arm_fault_at is None
+
     def _place_gripper(self) -> None:
-        q = self.arm.q
-        self.world.set_gripper(self.arm.fk(q), float(q[0] + q[1]),
-                               self.gripper.opening * self.params.gripper.open_angle)
+        """Put the gripper body at ``fk(q)`` with the fingers at ``opening * open_angle``
+        (``fk`` is a pure function of ``q``: it is evaluated again only when ``q`` changed)."""
+        arm = self.arm
+        q = arm.q
+        ql = q.tolist()
+        if ql != self._fk_q:
+            tool = arm.fk(q)
+            self._fk_q = ql
+            self._fk_tool = tuple(float(v) for v in np.asarray(tool, dtype=float).reshape(3))
+        x, y, z = self._fk_tool
+        open_angle = self.params.gripper.open_angle
+        angles = tuple(o * open_angle for o in self.gripper.opening.tolist())
+        self.world._place(x, y, z, float(q[0] + q[1]), angles)
 
     def _poll(self) -> None:
         self._reads_since_advance += 1

@@ -147,3 +147,43 @@ def test_show_writes_pictures(tmp_path) -> None:
     paths = show(1, "murano", tmp_path)
     assert [p.name for p in paths] == ["rgb.png", "depth.png", "overview.png"]
     assert all(p.stat().st_size > 10_000 for p in paths)
+
+
+def _frames_equal(a: dict, b: dict) -> None:
+    assert set(a) == set(b) == {"rgb", "depth", "true_depth", "instance"}
+    for key in a:
+        assert a[key].dtype == b[key].dtype and a[key].shape == b[key].shape, key
+        assert np.array_equal(a[key], b[key]), key
+
+
+@pytest.mark.parametrize("size", [None, (321, 181)])
+def test_fast_render_equals_the_reference_algorithm(size) -> None:
+    """The static-bench shortcut (only blocks near moving objects are cast again) gives the
+    frames of the straightforward algorithm (every block cast against the whole scene),
+    noise included, also with odd image sizes (pixels outside the 2x2 blocks)."""
+    import dataclasses
+
+    from test_sim_helpers import go_below, ik, move_joints
+
+    from sim_drivers.camera import SimCamera
+
+    r = SimRobot.from_seed(3, "malling_centenary")
+    config = r.camera.config
+    if size is not None:
+        w, h = size
+        config = dataclasses.replace(config, width=w, height=h, fx=config.fx * w / 1280,
+                                     fy=config.fy * h / 720, cx=w / 2 - 0.3, cy=h / 2 + 0.2)
+    fast = SimCamera(r.world, config, r.params, seed=7)
+    ref = SimCamera(r.world, config, r.params, seed=7)
+    _frames_equal(fast.render(), ref._render_reference())
+    _frames_equal(fast.render(), ref._render_reference())  # unchanged poses: cached hits
+    r.ready()
+    bid = max(r.world.scene.ripe_berries, key=lambda b: b.diameter).id
+    c = r.world.berry_position(bid)
+    go_below(r, c + np.array([0.0, 0.0, 0.03]), 0.05)  # the gripper in view, near berries
+    _frames_equal(fast.render(), ref._render_reference())
+    r.world.detach({bid})
+    r.advance(0.1)  # a falling berry
+    _frames_equal(fast.render(), ref._render_reference())
+    move_joints(r, ik(r, np.array([0.0, 0.3, 0.05])), 1.5)
+    _frames_equal(fast.render(), ref._render_reference())

@@ -199,3 +199,58 @@ def test_setpoints_need_an_enabled_homed_arm() -> None:
     r = SimRobot.from_seed(3, "malling_centenary")
     with pytest.raises(HardwareError):
         r.arm.send_setpoint(r.arm.q, np.zeros(3), np.zeros(3))
+
+
+def _advance_reference(r: SimRobot, dt: float) -> None:
+    """The per-step loop of the time model, spelled out (no batching, no caches)."""
+    step = r.world.model.opt.timestep
+    for _ in range(round(dt / step)):
+        r.arm.update(step)
+        r.gripper.update(step)
+        q = r.arm.q
+        r.world.set_gripper(r.arm.fk(q), float(q[0] + q[1]),
+                            r.gripper.opening * r.params.gripper.open_angle)
+        r.world.step(1)
+    r._reads_since_advance = 0
+
+
+def test_advance_equals_the_per_step_reference(monkeypatch) -> None:
+    """``SimRobot.advance`` (batched quiet stretches, skipped no-op updates) gives the same
+    states as the straightforward per-step loop through a close, cut and release."""
+    fast, ref = SimRobot.from_seed(3, "malling_centenary"), SimRobot.from_seed(3,
+                                                                              "malling_centenary")
+    monkeypatch.setattr(ref, "advance", lambda dt: _advance_reference(ref, dt))
+    ref.arm._advance = ref.advance
+
+    def same() -> None:
+        assert fast.time == ref.time
+        assert np.array_equal(fast.world.data.qpos, ref.world.data.qpos)
+        assert np.array_equal(fast.world.data.qvel, ref.world.data.qvel)
+        assert np.array_equal(fast.world.data.mocap_pos, ref.world.data.mocap_pos)
+        assert np.array_equal(fast.arm.q, ref.arm.q) and np.array_equal(fast.arm.qd, ref.arm.qd)
+        assert np.array_equal(fast.gripper.opening, ref.gripper.opening)
+        assert np.array_equal(fast.gripper.blocked, ref.gripper.blocked)
+        assert fast.truth.hits() == ref.truth.hits()
+        assert fast.truth.cut() == ref.truth.cut()
+
+    bid = _lone_ripe(fast.world)
+    c = fast.world.berry_position(bid)
+    for r in (fast, ref):
+        r.ready()
+    same()
+    for r in (fast, ref):
+        _swallow(r, c)
+    same()
+    for r in (fast, ref):
+        r.gripper.close()
+        r.advance(0.5)
+        r.gripper.cut()
+        r.advance(0.4)
+    same()
+    for r in (fast, ref):
+        r.gripper.open()
+        r.advance(0.5)
+        r.arm.home()
+        r.advance(0.5)
+    same()
+    assert fast.truth.cut() == [bid]

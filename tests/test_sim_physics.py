@@ -116,3 +116,46 @@ def test_cutting_through_a_disc_finds_the_peduncle(world: World) -> None:
     mid = (a + b) / 2
     segs = world.segments_through_disc(mid, 0.005)
     assert any(s.cuts == (bid,) for s in segs)
+
+
+def _same_world_state(a: World, b: World) -> None:
+    assert a.time == b.time
+    assert np.array_equal(a.data.qpos, b.data.qpos)
+    assert np.array_equal(a.data.qvel, b.data.qvel)
+    assert np.array_equal(a.finger_force, b.finger_force)
+    assert a.contacts.hits == b.contacts.hits
+
+
+def test_batched_advance_equals_stepping_one_by_one() -> None:
+    """``World.advance`` runs contact-free stretches as one ``mj_step`` batch; the result
+    is the same as ``step`` one at a time, also while the gripper pushes a berry."""
+    scene = generate_scene(3, "malling_centenary")
+    a, b = World(scene), World(scene)
+    a.advance(0.6)
+    b.step(300)
+    _same_world_state(a, b)
+    bid = _lone_ripe(a)
+    tool = a.berry_position(bid) + np.array([-0.045, 0.0, 0.04])  # a finger in the berry
+    for w in (a, b):
+        w.set_gripper(tool, 0.0, w.finger_angle)
+    a.advance(0.3)
+    b.step(150)
+    _same_world_state(a, b)
+    assert a.contacts.hits[bid].peak_force > 0.0
+    for w in (a, b):
+        w.set_gripper(np.array([0.0, 0.0, -0.5]), 0.0, w.finger_angle)
+    a.advance(0.5)
+    b.step(250)
+    _same_world_state(a, b)
+
+
+def test_gripper_quaternions_are_quat_yaw_pitch() -> None:
+    from sim_drivers.physics import quat_yaw_pitch
+
+    w = World(generate_scene(3, "malling_centenary"), settle=False)
+    angles = np.array([0.1, -0.3, 0.52])
+    w.set_gripper(np.array([0.1, 0.4, 0.3]), 0.7, angles)
+    assert np.array_equal(w.data.mocap_quat[w.gripper_mocap], quat_yaw_pitch(0.7, 0.0))
+    for k, mid in enumerate(w.finger_mocap):
+        az = 0.7 + 2 * np.pi * k / len(w.finger_mocap)
+        assert np.array_equal(w.data.mocap_quat[mid], quat_yaw_pitch(az, angles[k]))
