@@ -260,8 +260,10 @@ class PerceptionConfig:
     min_area_px: int = _field(350, "smallest berry mask", unit="px", ge=1)
     split_touching: bool = _field(True, "split touching berries at their distance ridge")
     depth_jump: float = _field(
-        0.015, "a depth step this large between neighbouring pixels separates berries",
-        unit="m", ge=0,
+        0.015,
+        "a depth step this large between neighbouring pixels separates berries",
+        unit="m",
+        ge=0,
     )
     mask_erode_px: int = _field(
         2, "mask erosion before localising (drops flying pixels at edges)", unit="px", ge=0, le=20

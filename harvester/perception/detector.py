@@ -76,6 +76,9 @@ class ColourDetectorParams:
     peak_ratio: float = 0.55
     #: Peaks closer than this fraction of the larger radius belong to one berry.
     peak_separation: float = 1.0
+    #: Two notches in a blob's outline deeper than this fraction of its equivalent radius
+    #: mark two overlapping berries: the blob is cut along the line between them.
+    notch_depth: float = 0.2
 
 
 def depth_edges(depth: np.ndarray, jump: float) -> np.ndarray:
@@ -118,6 +121,44 @@ def _peaks(dist: np.ndarray, params: ColourDetectorParams) -> list[tuple[float, 
     return kept
 
 
+def _notch_cut(blob: np.ndarray, notch_depth: float) -> list[np.ndarray] | None:
+    """Two parts of a blob cut between its two deepest outline notches (convexity defects),
+    or ``None`` when it has fewer than two notches deeper than ``notch_depth`` times its
+    equivalent radius (one round berry)."""
+    if notch_depth <= 0:
+        return None
+    img = np.pad(blob, 1).astype(np.uint8)
+    contours, _ = cv2.findContours(img, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        return None
+    contour = max(contours, key=cv2.contourArea)
+    if len(contour) < 8:
+        return None
+    hull = cv2.convexHull(contour, returnPoints=False)
+    try:
+        defects = cv2.convexityDefects(contour, hull)
+    except cv2.error:  # a self-intersecting outline
+        return None
+    if defects is None or len(defects) < 2:
+        return None
+    defects = np.asarray(defects).reshape(-1, 4)  # OpenCV 4 and 5 differ in the shape
+    points = np.asarray(contour).reshape(-1, 2)
+    radius = np.sqrt(np.count_nonzero(blob) / np.pi)
+    depth = defects[:, 3] / 256.0
+    deep = np.argsort(-depth)[:2]
+    if depth[deep[1]] < notch_depth * radius:
+        return None
+    (x0, y0), (x1, y1) = (points[defects[i, 2]] - 1 for i in deep)
+    rows, cols = np.nonzero(blob)
+    side = (x1 - x0) * (rows - y0) - (y1 - y0) * (cols - x0)  # which side of the cut line
+    parts = []
+    for keep in (side >= 0, side < 0):
+        part = np.zeros_like(blob)
+        part[rows[keep], cols[keep]] = True
+        parts.append(part)
+    return parts
+
+
 class ColourDetector:
     """Ripe berries by colour (see the module docstring)."""
 
@@ -156,8 +197,12 @@ class ColourDetector:
             rows = np.flatnonzero(mask.any(axis=1))
             cols = np.flatnonzero(mask.any(axis=0))
             r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
-            depth = np.asarray(frame.depth)[r0:r1, c0:c1]
-            mask[r0:r1, c0:c1] &= ~depth_edges(depth, self.params.depth_jump)
+            depth = np.asarray(frame.depth)[r0:r1, c0:c1].astype(np.float32)
+            depth = cv2.medianBlur(np.nan_to_num(depth, nan=0.0, posinf=0.0), 5)
+            # Steps inside a blob, away from its rim (where a round surface turns away steeply).
+            sub = mask[r0:r1, c0:c1]
+            interior = cv2.erode(sub.astype(np.uint8), _disk(5)).astype(bool)
+            sub &= ~(depth_edges(depth, self.params.depth_jump) & interior)
         return self.detect_mask(mask)
 
     def detect_mask(self, mask: np.ndarray) -> list[Detection]:
@@ -186,7 +231,10 @@ class ColourDetector:
         dist = cv2.distanceTransform(padded, cv2.DIST_L2, 5)[1:-1, 1:-1]
         peaks = _peaks(dist, self.params)
         if len(peaks) < 2:
-            return [blob]
+            cut = _notch_cut(blob, self.params.notch_depth)
+            if cut is None:
+                return [blob]
+            return [part for part in cut if np.any(part)]
         rows, cols = np.nonzero(blob)
         centres = np.array([(r, c) for r, c, _ in peaks])
         radii = np.array([rad for _, _, rad in peaks])

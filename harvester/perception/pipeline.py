@@ -112,8 +112,8 @@ def localise(
     * The berry's centre lies on the ray through the middle of its silhouette, one radius
       behind the visible front surface on that ray; the radius is half the lateral spread
       of its points (the berry is taken to be round in cross-section).
-    * The box is axis-aligned in the arm frame: ``x`` and ``z`` where the silhouette's edge
-      rays cross the upright plane through the centre, and as deep (``y``) as it is wide.
+    * The box is axis-aligned in the arm frame, centred on the centre: as wide (``x``) and
+      as high (``z``) as the silhouette at the centre's distance, as deep (``y``) as wide.
 
     ``erode_px`` is how far (pixels) the mask was eroded: the extents are widened by that
     much again. Returns ``None`` when too few points survive.
@@ -130,8 +130,8 @@ def localise(
     if len(p) < MIN_TARGET_POINTS:
         return None
     # The silhouette's edges (pixel borders) from every mask pixel, the erosion given back.
-    u_lo, u_hi = u.min() - erode_px - 0.5, u.max() + erode_px + 0.5
-    v_lo, v_hi = v.min() - erode_px - 0.5, v.max() + erode_px + 0.5
+    u_lo, u_hi = u.min() - erode_px, u.max() + erode_px
+    v_lo, v_hi = v.min() - erode_px, v.max() + erode_px
     # The centre ray: through the middle of the silhouette (robust percentiles).
     uc = float(np.mean(np.percentile(u[keep], [0.5, 99.5])))
     vc = float(np.mean(np.percentile(v[keep], [0.5, 99.5])))
@@ -148,21 +148,13 @@ def localise(
     near = off_ray <= 0.4 * radius
     front = float(np.median(rng[near])) if np.any(near) else float(rng.min())
     centre_cam = ray * (front + radius)
-    # The box: where the silhouette's edge rays cross the upright plane through the centre
-    # (facing the camera along the arm's y), and as deep as it is wide.
+    # The box: centred on the centre, as wide and as high as the silhouette at the centre's
+    # distance, and as deep as it is wide.
     centre = camera_to_arm.apply(centre_cam)
-    u_mid, v_mid = (u_lo + u_hi) / 2, (v_lo + v_hi) / 2
-    edges = np.array([[u_lo, v_mid], [u_hi, v_mid], [u_mid, v_lo], [u_mid, v_hi]])
-    rays = np.column_stack([(edges[:, 0] - k.cx) / k.fx, (edges[:, 1] - k.cy) / k.fy, np.ones(4)])
-    d = camera_to_arm.apply_vectors(rays)
-    o = camera_to_arm.translation
-    hits = o + d * ((centre[1] - o[1]) / d[:, 1])[:, None]
-    x_lo, x_hi = sorted(hits[:2, 0])
-    z_lo, z_hi = sorted(hits[2:, 2])
-    half = (x_hi - x_lo) / 2
-    lo = np.array([x_lo, centre[1] - half, z_lo])
-    hi = np.array([x_hi, centre[1] + half, z_hi])
-    return centre, Box(lo, hi)
+    half_w = 0.5 * (u_hi - u_lo) / k.fx * centre_cam[2]
+    half_h = 0.5 * (v_hi - v_lo) / k.fy * centre_cam[2]
+    half = np.array([half_w, half_w, half_h])
+    return centre, Box(centre - half, centre + half)
 
 
 def perceive(
