@@ -163,6 +163,16 @@ def _sim_show(args: argparse.Namespace, config: Config) -> int:
     return 0
 
 
+def _sim_accuracy(args: argparse.Namespace, config: Config) -> int:
+    from harvester.evaluation.perception import PERCEPTION_SEEDS, evaluate, format_reports
+
+    seeds = PERCEPTION_SEEDS[: args.frames]
+    reports = [evaluate(c, seeds, config) for c in args.cultivar]
+    print(f"perception accuracy on simulated frames, seeds {seeds[0]}..{seeds[-1]}")
+    print(format_reports(reports))
+    return 0 if all(all(r.passes().values()) for r in reports) else 1
+
+
 def _sim_firmware(args: argparse.Namespace, config: Config) -> int:
     from sim_drivers import firmware
 
@@ -241,6 +251,14 @@ def build_parser() -> argparse.ArgumentParser:
     p_show.add_argument("--cultivar", default="murano")
     p_show.add_argument("--out", default="out/scene", help="output folder")
     p_show.set_defaults(func=_sim_show)
+    p_acc = sim_sub.add_parser(
+        "accuracy", help="perception accuracy against the simulator's ground truth"
+    )
+    p_acc.add_argument(
+        "--cultivar", action="append", default=None, help="cultivar(s) (default: both)"
+    )
+    p_acc.add_argument("--frames", type=int, default=50, help="frames per cultivar (max 50)")
+    p_acc.set_defaults(func=_sim_accuracy)
     p_fw = sim_sub.add_parser(
         "firmware", help="serve the emulated arm and gripper firmware on a pseudo-terminal"
     )
@@ -259,6 +277,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if getattr(args, "func", None) is _sim_accuracy and not args.cultivar:
+        args.cultivar = ["murano", "malling_centenary"]
     try:
         config = load_config(args.config)
         return int(args.func(args, config))
