@@ -26,8 +26,6 @@ from states.context import Context
 #: A sensor condition must hold this long before it stops a motion (one noisy sample
 #: does not abort an attempt), s.
 SENSOR_HOLD_S = 0.02
-#: After the push-back, how long the berry may take to settle back in view, s.
-DRAG_SETTLE_S = 0.3
 
 #: The separation stage each state belongs to, for the records.
 STAGE_OF = {
@@ -92,9 +90,7 @@ def upward_zigzag(ctx: Context) -> str:
 def drag(ctx: Context) -> str:
     plan = _plan(ctx)
     # While dragging, the berry lags on its peduncle against one side of the cup, where the
-    # IR sensors of the far side cannot see it: presence is judged after the push-back,
-    # which brings it back to the axis.
+    # IR sensors of the far side cannot see it; it is often still there after the push-back.
+    # Closing the fingers centres it: the cut stage checks it is inside once they are closed.
     move_through(ctx, plan.stage("top"), gripper_monitor(ctx, lambda r: None))
-    if not wait_for(ctx, lambda r: r.berry_present, DRAG_SETTLE_S).berry_present:
-        raise StageAbort(FailureReason.BERRY_LOST, "the berry left the gripper during the drag")
     return "dragged"  # the top stage succeeds with the cut (fingers closed, nothing caught)
