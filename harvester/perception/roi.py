@@ -122,24 +122,26 @@ def count_blocks(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarr
     z_blank = z1 + CALYX_BLANK * h
 
     sel = _candidates(pts, np.array([xe[0], ye[0], z_bottom]), np.array([xe[3], ye[3], z_top]))
-    x, y, z = sel[:, 0], sel[:, 1], sel[:, 2]
-    inside = (x >= xe[0]) & (x < xe[3])
-    inside &= y >= ye[0]
-    inside &= y < ye[3]
-    inside &= z >= z_bottom
-    inside &= z < z_top
-    sel = sel[inside]
     if len(sel) == 0:
         return np.zeros((4, 3, 3), dtype=np.int64)
-    x, y, z = sel[:, 0], sel[:, 1], sel[:, 2]
+    # Contiguous columns; the comparisons below are exact float64 ones with the edges.
+    x, y, z = (np.ascontiguousarray(sel[:, a]) for a in range(3))
+    outside = (x < xe[0]) | (x >= xe[3]) | (y < ye[0]) | (y >= ye[3])
+    outside |= (z < z_bottom) | (z >= z_top)
 
     # Exact half-open bin indices by comparing with the edges themselves (no rounding).
-    col = (x >= xe[1]).astype(np.intp) + (x >= xe[2])
-    row = (y >= ye[1]).astype(np.intp) + (y >= ye[2])
-    layer = 3 - ((z >= z0).astype(np.intp) + (z >= z_mid) + (z >= z1))  # 0 = layer 1
-    keep = ~((layer == 0) & (row == 1) & (col == 1) & (z < z_blank))
+    col = (x >= xe[1]).astype(np.intp)
+    col += x >= xe[2]
+    row = (y >= ye[1]).astype(np.intp)
+    row += y >= ye[2]
+    layer = 3 - (z >= z0).astype(np.intp)  # 0 = layer 1 ... 3 = layer 4
+    layer -= z >= z_mid
+    layer -= z >= z1
     flat = (layer * 3 + row) * 3 + col
-    counts = np.bincount(flat[keep], minlength=36)
+    # The calyx blank below layer 1's central block, and the candidates outside: bin 36.
+    outside |= (flat == 4) & (z < z_blank)
+    flat[outside] = 36
+    counts = np.bincount(flat, minlength=37)[:36]
     return counts.reshape(4, 3, 3).astype(np.int64, copy=False)
 
 
