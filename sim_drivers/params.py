@@ -88,6 +88,10 @@ class PhysicsParams:
     friction_gripper: float = 0.5  # berry on the gripper's plastic fingers
     settle_time: float = 2.0  # s simulated after building so the plant hangs at rest
     loose_pool: int = 4  # free bodies available for cut berries at any one time
+    # kg: what stays on a cut peduncle's last hinge (its stump). A near-zero mass there makes
+    # the joint-space inertia matrix singular and MuJoCo diverges; a gram-scale stump is
+    # both physical (a few cm of peduncle) and stable at the 2 ms step.
+    stump_mass: float = 0.0005
 
     def segment_stiffness(self, diameter: float, modulus: float, length: float) -> float:
         """Bending stiffness ``E I / L`` of a rod segment [N m/rad]."""

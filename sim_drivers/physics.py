@@ -758,8 +758,9 @@ class World:
         # the attached copy leaves the physics: no contacts, (almost) no load on the stump
         m.geom_contype[bgeom] = 0
         m.geom_conaffinity[bgeom] = 0
-        m.body_mass[body] = 1e-7
-        m.body_inertia[body] = [1e-12, 1e-12, 1e-12]
+        scale = self.params.physics.stump_mass / max(float(m.body_mass[body]), 1e-9)
+        m.body_mass[body] = self.params.physics.stump_mass
+        m.body_inertia[body] = m.body_inertia[body] * min(scale, 1.0)
         self.geom_berry[lgeom] = bid
         self.geom_berry[bgeom] = -1
         self._berry_lut = self.geom_berry.tolist()
