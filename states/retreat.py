@@ -9,6 +9,9 @@ from states.actions import berry_kept, gripper_monitor, move_through, wait_for
 from states.context import AttemptSummary, Context
 from states.separate import obstacles, record
 
+#: How long the IR sensors must miss the berry on the way to the punnet to call it lost, s.
+LOST_AFTER_S = 0.3
+
 
 def down_and_away(ctx: Context) -> np.ndarray:
     """Straight down to the travel height, then across to the punnet."""
@@ -53,7 +56,9 @@ def finish(ctx: Context, success: bool) -> None:
 
 
 def run(ctx: Context) -> str:
-    move_through(ctx, down_and_away(ctx), gripper_monitor(ctx, berry_kept))
+    # The cut berry rolls in the closed cup on the way; it counts as lost only when the IR
+    # sensors stay blind to it for a while.
+    move_through(ctx, down_and_away(ctx), gripper_monitor(ctx, berry_kept, LOST_AFTER_S))
     ctx.devices.gripper.open()
     wait_for(ctx, lambda r: not r.berry_present, ctx.config.harvest.sensor_timeout_s)
     finish(ctx, success=True)
