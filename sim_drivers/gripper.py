@@ -32,6 +32,9 @@ from sim_drivers.faults import FaultPlan
 from sim_drivers.params import GripperGeometry
 from sim_drivers.physics import World
 
+#: Fingers closed at least this far (opening fraction) hold what the cutter cut.
+HOLD_OPENING = 0.5
+
 
 class SimGripper:
     """A simulated gripper driving the fingers of the gripper body in a :class:`World`."""
@@ -67,6 +70,7 @@ class SimGripper:
     # ----- Gripper protocol -----------------------------------------------------------
 
     def open(self) -> None:
+        self.world.release()  # what the closed cup held falls out as the fingers open
         self.target = 1.0
         self._delay = self.faults.gripper_delay
         self.blocked[:] = False
@@ -153,6 +157,22 @@ class SimGripper:
         z = pivot_z + g.tip_offset(0.0)[1] - g.cutter_below_tip
         return np.array([self.world.tool_pos[0], self.world.tool_pos[1], z])
 
+    def inside_cup(self) -> list[int]:
+        """Ids of the berries/flowers whose centre is inside the cup (above the palm,
+        within the finger circle, below the closed fingertips)."""
+        g = self.geometry
+        w = self.world
+        pivot_z = w.tool_pos[2] - g.pivot_below_tool
+        top = pivot_z + g.tip_offset(0.0)[1]
+        out = []
+        for bid, c in w.berry_positions().items():
+            if bid in w.retired:
+                continue
+            r = np.hypot(*(c[:2] - w.tool_pos[:2]))
+            if r < g.pivot_radius and pivot_z < c[2] < top:
+                out.append(bid)
+        return out
+
     def _finish_cut(self) -> None:
         if self.faults.cutter_jam:
             self.faults.cutter_jam = False
@@ -163,6 +183,9 @@ class SimGripper:
         new = self.world.detach(set(ids))
         self.cut_log.append((self._clock(), tuple(sorted(new))))
         self.cutter = CutterState.DONE
+        if float(np.max(self.opening)) <= HOLD_OPENING:  # a closed cup holds what it cut
+            for bid in sorted(new & set(self.inside_cup())):
+                self.world.hold(bid)
 
     # ----- IR -------------------------------------------------------------------------
 

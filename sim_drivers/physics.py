@@ -385,6 +385,9 @@ class World:
         self.leaf_body = {lf.id: name(B, f"leaf{lf.id}") for lf in self.scene.leaves}
         self.loose_body = [name(B, f"loose{k}") for k in range(self.params.physics.loose_pool)]
         self.loose_of: dict[int, int] = {}  # berry id -> pool slot
+        # cut berries held in the closed cup: berry id -> (position, quaternion) relative to
+        # the gripper body; they move with it until the fingers open (see hold())
+        self.held: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._slot_berry: list[int | None] = [None] * len(self.loose_body)
         self._slot_age: list[float] = [0.0] * len(self.loose_body)
         self.gripper_body = name(B, "gripper")
@@ -504,6 +507,8 @@ class World:
         """Advance ``n`` physics steps, logging gripper contacts after each."""
         m, d = self.model, self.data
         for _ in range(n):
+            if self.held:
+                self._carry_held()
             mujoco.mj_step(m, d)
             self._stepped = self._placed
             self._log_contacts()
@@ -711,6 +716,74 @@ class World:
                 self.cut_ids.add(bid)
                 new.add(bid)
         return new
+
+    def hold(self, berry_id: int) -> bool:
+        """A cut berry inside the closed cup is carried by it: from now on it moves rigidly
+        with the gripper (its pose relative to the gripper body frozen, no contacts) until
+        :meth:`release`. A free light body squeezed between kinematically driven finger
+        plates makes MuJoCo's contact solver diverge; a closed cup holds its berry anyway.
+        Returns whether the berry is now held (it must have been cut)."""
+        slot = self.loose_of.get(berry_id)
+        if slot is None or berry_id in self.held:
+            return False
+        m, d = self.model, self.data
+        lb = self.loose_body[slot]
+        gp = d.mocap_pos[self.gripper_mocap].copy()
+        gq = d.mocap_quat[self.gripper_mocap].copy()
+        qadr = int(m.jnt_qposadr[m.body_jntadr[lb]])
+        inv = np.zeros(4)
+        mujoco.mju_negQuat(inv, gq)
+        rel_pos = np.zeros(3)
+        mujoco.mju_rotVecQuat(rel_pos, d.qpos[qadr : qadr + 3] - gp, inv)
+        rel_quat = np.zeros(4)
+        mujoco.mju_mulQuat(rel_quat, inv, d.qpos[qadr + 3 : qadr + 7].copy())
+        self.held[berry_id] = (rel_pos, rel_quat)
+        geom = int(m.body_geomadr[lb])
+        self._held_collision = getattr(self, "_held_collision", {})
+        self._held_collision[berry_id] = (int(m.geom_contype[geom]), int(m.geom_conaffinity[geom]))
+        m.geom_contype[geom] = 0
+        m.geom_conaffinity[geom] = 0
+        m.body_gravcomp[lb] = 1.0
+        return True
+
+    def release(self) -> list[int]:
+        """Let every held berry go (the fingers opened); returns their ids."""
+        m, d = self.model, self.data
+        out = []
+        for bid in list(self.held):
+            slot = self.loose_of.get(bid)
+            del self.held[bid]
+            out.append(bid)
+            if slot is None:
+                continue
+            lb = self.loose_body[slot]
+            geom = int(m.body_geomadr[lb])
+            contype, conaffinity = self._held_collision.pop(bid)
+            m.geom_contype[geom] = contype
+            m.geom_conaffinity[geom] = conaffinity
+            m.body_gravcomp[lb] = 0.0
+            vadr = int(m.jnt_dofadr[m.body_jntadr[lb]])
+            d.qvel[vadr : vadr + 6] = 0.0
+        return out
+
+    def _carry_held(self) -> None:
+        m, d = self.model, self.data
+        gp = d.mocap_pos[self.gripper_mocap]
+        gq = d.mocap_quat[self.gripper_mocap]
+        for bid, (rel_pos, rel_quat) in self.held.items():
+            slot = self.loose_of.get(bid)
+            if slot is None:
+                continue
+            lb = self.loose_body[slot]
+            qadr = int(m.jnt_qposadr[m.body_jntadr[lb]])
+            vadr = int(m.jnt_dofadr[m.body_jntadr[lb]])
+            pos = np.zeros(3)
+            mujoco.mju_rotVecQuat(pos, rel_pos, gq)
+            d.qpos[qadr : qadr + 3] = gp + pos
+            quat = np.zeros(4)
+            mujoco.mju_mulQuat(quat, gq, rel_quat)
+            d.qpos[qadr + 3 : qadr + 7] = quat
+            d.qvel[vadr : vadr + 6] = 0.0
 
     def _free_slot(self) -> int:
         for k, owner in enumerate(self._slot_berry):

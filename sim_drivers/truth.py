@@ -39,18 +39,7 @@ class GroundTruth:
     def inside_gripper(self) -> list[int]:
         """Ids of the berries/flowers whose centre is inside the cup (above the palm,
         within the finger circle, below the closed fingertips)."""
-        g = self.gripper.geometry
-        w = self.world
-        pivot_z = w.tool_pos[2] - g.pivot_below_tool
-        top = pivot_z + g.tip_offset(0.0)[1]
-        out = []
-        for bid, c in w.berry_positions().items():
-            if bid in w.retired:
-                continue
-            r = np.hypot(*(c[:2] - w.tool_pos[:2]))
-            if r < g.pivot_radius and pivot_z < c[2] < top:
-                out.append(bid)
-        return out
+        return self.gripper.inside_cup()
 
     def cut(self) -> list[int]:
         """Ids of everything cut off so far (in the order cut)."""

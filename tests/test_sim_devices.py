@@ -22,9 +22,10 @@ from sim_drivers.scene import Berry, Scene, Truss, berry_mass
 
 def _lone_ripe(world: World) -> int:
     pos = world.berry_positions()
-    return max(world.scene.ripe_berries,
-               key=lambda b: min(np.linalg.norm(pos[b.id] - p) for i, p in pos.items()
-                                 if i != b.id)).id
+    return max(
+        world.scene.ripe_berries,
+        key=lambda b: min(np.linalg.norm(pos[b.id] - p) for i, p in pos.items() if i != b.id),
+    ).id
 
 
 def _swallow(robot: SimRobot, centre: np.ndarray) -> None:
@@ -126,6 +127,32 @@ def test_swallow_close_cut_keeps_the_berry_in_the_cup(robot: SimRobot) -> None:
     assert robot.truth.damaged(target=bid) == []
 
 
+def test_the_closed_cup_carries_the_cut_berry_and_drops_it_when_opened(robot: SimRobot) -> None:
+    bid = _lone_ripe(robot.world)
+    c = robot.world.berry_position(bid)
+    _swallow(robot, c)
+    robot.gripper.close()
+    robot.advance(0.6)
+    robot.gripper.cut()
+    robot.advance(0.4)
+    assert bid in robot.world.held
+    # A brisk move down and sideways: the berry stays in the cup, the physics stays sane.
+    here = robot.arm.tool_position
+    move_line(robot, here, here + np.array([0.06, -0.05, -0.08]), 0.15)
+    assert bid in robot.truth.inside_gripper()
+    assert robot.gripper.read().berry_present
+    assert np.all(np.isfinite(robot.world.data.qpos))
+    robot.gripper.open()
+    robot.advance(0.5)
+    assert bid not in robot.world.held  # released: a free body again, colliding
+    w = robot.world
+    geom = int(w.model.body_geomadr[w.loose_body[w.loose_of[bid]]])
+    assert (
+        w.model.geom_contype[geom] != 0
+        and w.model.body_gravcomp[w.loose_body[w.loose_of[bid]]] == 0
+    )
+
+
 def test_ir_offset_follows_the_berry(robot: SimRobot) -> None:
     bid = _lone_ripe(robot.world)
     c = robot.world.berry_position(bid)
@@ -145,17 +172,32 @@ def _pair_scene() -> Scene:
     bench = BenchLayout()
     node = (0.0, 0.42, 0.42)
     support = ((0.0, 0.6, 0.64), (0.0, 0.545, 0.63), (0.0, 0.44, 0.63))
-    truss = Truss(id=100, plant=0, support=support,
-                  points=((0.0, 0.44, 0.63), (0.0, 0.43, 0.55), (0.0, 0.42, 0.48), node))
+    truss = Truss(
+        id=100,
+        plant=0,
+        support=support,
+        points=((0.0, 0.44, 0.63), (0.0, 0.43, 0.55), (0.0, 0.42, 0.48), node),
+    )
     berries = []
     for i, dx in enumerate((-0.019, 0.019)):
         ped = (node, (dx * 0.6, 0.42, 0.39), (dx, 0.42, 0.36))
         from sim_drivers.params import PhysicsParams
-        berries.append(Berry(id=101 + i, kind="ripe", truss=100, truss_point=3, peduncle=ped,
-                             diameter=0.036, length=0.040,
-                             mass=berry_mass(0.036, 0.040, PhysicsParams())))
-    return Scene(seed=0, cultivar="murano", bench=bench, trusses=(truss,),
-                 berries=tuple(berries), leaves=())
+
+        berries.append(
+            Berry(
+                id=101 + i,
+                kind="ripe",
+                truss=100,
+                truss_point=3,
+                peduncle=ped,
+                diameter=0.036,
+                length=0.040,
+                mass=berry_mass(0.036, 0.040, PhysicsParams()),
+            )
+        )
+    return Scene(
+        seed=0, cultivar="murano", bench=bench, trusses=(truss,), berries=tuple(berries), leaves=()
+    )
 
 
 def test_a_blocked_finger_is_reported() -> None:
@@ -208,8 +250,9 @@ def _advance_reference(r: SimRobot, dt: float) -> None:
         r.arm.update(step)
         r.gripper.update(step)
         q = r.arm.q
-        r.world.set_gripper(r.arm.fk(q), float(q[0] + q[1]),
-                            r.gripper.opening * r.params.gripper.open_angle)
+        r.world.set_gripper(
+            r.arm.fk(q), float(q[0] + q[1]), r.gripper.opening * r.params.gripper.open_angle
+        )
         r.world.step(1)
     r._reads_since_advance = 0
 
@@ -217,8 +260,10 @@ def _advance_reference(r: SimRobot, dt: float) -> None:
 def test_advance_equals_the_per_step_reference(monkeypatch) -> None:
     """``SimRobot.advance`` (batched quiet stretches, skipped no-op updates) gives the same
     states as the straightforward per-step loop through a close, cut and release."""
-    fast, ref = SimRobot.from_seed(3, "malling_centenary"), SimRobot.from_seed(3,
-                                                                              "malling_centenary")
+    fast, ref = (
+        SimRobot.from_seed(3, "malling_centenary"),
+        SimRobot.from_seed(3, "malling_centenary"),
+    )
     monkeypatch.setattr(ref, "advance", lambda dt: _advance_reference(ref, dt))
     ref.arm._advance = ref.advance
 
