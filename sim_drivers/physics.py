@@ -14,8 +14,8 @@ The model is generated in code from a :class:`~sim_drivers.scene.Scene`:
 * a leaf is a thin box on a springy petiole hinged at the plant crown;
 * the table and the irrigation tubes are static;
 * the gripper is kinematically driven (mocap bodies): a palm with its housing and three
-  fingers of two capsules each, placed every step from the arm's tool pose and the finger
-  angle.
+  fingers of two plates (boxes) each, placed every step from the arm's tool pose and the finger
+  angle; a berry cut inside the closed cup is carried with it until the fingers open.
 
 Collision groups keep the model small and robust: berries touch berries, leaves, the
 table and the gripper; chain segments and leaves touch only the gripper (so a finger can
