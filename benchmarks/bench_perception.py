@@ -16,20 +16,12 @@ import statistics
 import time
 
 import numpy as np
+from timing import median_ms
 
 from harvester.config import Config
 from harvester.perception.hsi import rgb_to_packed_hsi, rgb_to_packed_hsi_reference
 from harvester.perception.pipeline import perceive
 from sim_drivers.robot import SimRobot
-
-
-def _median_ms(fn, repeat: int) -> float:
-    times = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times) * 1e3
 
 
 def main() -> None:
@@ -63,8 +55,8 @@ def main() -> None:
         print(f"| {name} | {statistics.median(s.get(name, 0.0) for s in steps) * 1e3:.1f} |")
     print(f"| **whole pipeline** | **{statistics.median(totals) * 1e3:.1f}** (goal < 80) |")
     print()
-    fast = _median_ms(lambda: rgb_to_packed_hsi(frame.rgb), args.repeat)
-    slow = _median_ms(lambda: rgb_to_packed_hsi_reference(frame.rgb), args.repeat)
+    fast = median_ms(lambda: rgb_to_packed_hsi(frame.rgb), args.repeat)
+    slow = median_ms(lambda: rgb_to_packed_hsi_reference(frame.rgb), args.repeat)
     print("| HSI of the full frame | median (ms) |")
     print("|---|---|")
     print(f"| lookup tables (ours) | {fast:.1f} |")

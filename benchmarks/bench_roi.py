@@ -12,10 +12,9 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
-import time
 
 import numpy as np
+from timing import median_ms
 
 from harvester.config import CameraConfig
 from harvester.perception.roi import count_blocks, occupancy, occupied_blocks
@@ -54,13 +53,6 @@ def synthetic_frame_cloud(seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.nda
     return pts, target - 0.015, target + 0.015
 
 
-def _median_ms(fn, repeat: int) -> float:
-    times = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times) * 1e3
 
 
 def crops_36(cloud, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -93,8 +85,8 @@ def main() -> None:
     pts32 = pts64.astype(np.float32)
     counts = count_blocks(pts64, lo, hi)
     in_roi = int(counts.sum())
-    t64 = _median_ms(lambda: count_blocks(pts64, lo, hi), args.repeat)
-    t32 = _median_ms(lambda: count_blocks(pts32, lo, hi), args.repeat)
+    t64 = median_ms(lambda: count_blocks(pts64, lo, hi), args.repeat)
+    t32 = median_ms(lambda: count_blocks(pts32, lo, hi), args.repeat)
 
     print(f"cloud: {len(pts64)} points, {in_roi} in the RoI; pinned to CPU {cpu}")
     print(f"occupied blocks (layer 4): {sorted(occupied_blocks(occupancy(counts)[3]))}")
@@ -106,7 +98,7 @@ def main() -> None:
         crop_counts = crops_36(cloud, lo, hi)
         # Open3D's crop is closed on both sides; away from the edges the counts agree.
         agree = int(np.abs(crop_counts - counts).sum())
-        t_crop = _median_ms(lambda: crops_36(cloud, lo, hi), max(5, args.repeat // 10))
+        t_crop = median_ms(lambda: crops_36(cloud, lo, hi), max(5, args.repeat // 10))
         print(f"| 36 Open3D box crops (baseline) | {t_crop:.2f} | 1.0x |")
         print(f"| count_blocks, float64 cloud | {t64:.2f} | {t_crop / t64:.0f}x |")
         print(f"| count_blocks, float32 cloud | {t32:.2f} | {t_crop / t32:.0f}x |")

@@ -13,15 +13,15 @@ Baseline: joint-space ruckig, rest-to-rest at every waypoint, with the same join
 
 from __future__ import annotations
 
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import ruckig
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from timing import median_ms
 
 from harvester.config import ArmConfig, MotionConfig
 from harvester.motion.scara import ScaraKinematics
@@ -162,14 +162,6 @@ def evaluate_baseline(
 # --------------------------------------------------------------------------------------
 
 
-def median_ms(fn, repeats: int = REPEATS) -> float:
-    fn()  # warm up
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times)
 
 
 def corners_only(path: np.ndarray) -> np.ndarray:
@@ -187,7 +179,7 @@ def corners_only(path: np.ndarray) -> np.ndarray:
 def bench_ours(path: np.ndarray, kin: ScaraKinematics, motion: MotionConfig, tol: float):
     planner = TrajectoryPlanner(kin, MotionLimits.from_config(motion), blend_tolerance=tol,
                                 limit_margin=motion.limit_margin)
-    ms = median_ms(lambda: planner.plan(path))
+    ms = median_ms(lambda: planner.plan(path), REPEATS)
     traj = planner.plan(path)
     chk = traj.check(1000.0)
     joint = max(
@@ -210,7 +202,7 @@ def main() -> None:
         label = f"{name} ({len(path)} wp)"
         rows.append((label, "ours, stop at corners", *bench_ours(path, kin, motion, 0.0)))
         rows.append((label, "ours, blend 1 mm", *bench_ours(path, kin, motion, 0.001)))
-        ms = median_ms(lambda path=path: plan_baseline(path, kin, limits))
+        ms = median_ms(lambda path=path: plan_baseline(path, kin, limits), REPEATS)
         base = evaluate_baseline(plan_baseline(path, kin, limits), path, kin, limits)
         rows.append((label, "baseline: joint-space ruckig, rest-to-rest", ms, base["duration"],
                      base["deviation"], base["waypoint"], base["joint"], base["cart_v"]))

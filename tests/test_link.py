@@ -3,11 +3,11 @@
 
 from __future__ import annotations
 
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
+from link_helpers import wait_for
 
 from drivers.arm import SerialArm
 from drivers.link import (
@@ -25,22 +25,8 @@ from drivers.protocol import (
     JointStateMsg,
     NakCode,
 )
-from harvester.hardware import DeviceFault, HardwareError
+from harvester.hardware import DeviceFault
 from sim_drivers.firmware import FirmwareEmulator, IdealArm, IdealGripper, WireFaults
-
-
-def wait_for(predicate: Callable[[], bool], timeout: float = 3.0) -> bool:
-    """Poll ``predicate`` (a ``HardwareError`` counts as not yet) for up to ``timeout`` s."""
-    deadline = time.monotonic() + timeout
-    while True:
-        try:
-            if predicate():
-                return True
-        except HardwareError:
-            pass
-        if time.monotonic() >= deadline:
-            return False
-        time.sleep(0.005)
 
 
 @pytest.fixture
@@ -69,7 +55,8 @@ def test_loopback_streams_and_caches_telemetry() -> None:
         assert wait_for(lambda: len(seen) == 2)
         latest = lnk.latest(JointStateMsg)
         assert latest is not None and latest[0] == JointStateMsg(
-            1.5, tuple(np.float32([0.1, 0.2, 0.3]).tolist()), (0.0, 0.0, 0.0), 3, "")
+            1.5, tuple(np.float32([0.1, 0.2, 0.3]).tolist()), (0.0, 0.0, 0.0), 3, ""
+        )
         assert [f.seq for f in seen] == [seq0, seq1] and seq1 == (seq0 + 1) & 0xFFFF
 
 
@@ -124,8 +111,7 @@ def test_commands_survive_dropped_frames_and_run_once() -> None:
     ideal = IdealArm()
     faults = WireFaults(drop_rate=0.25, seed=3)
     cfg = LinkConfig(retry_interval=0.02, max_retries=10)
-    with FirmwareEmulator(ideal, faults=faults) as emu, \
-            SerialLink(emu.device_path, cfg) as lnk:
+    with FirmwareEmulator(ideal, faults=faults) as emu, SerialLink(emu.device_path, cfg) as lnk:
         for _ in range(20):
             lnk.request(Enable(), timeout=2.0)
         assert lnk.stats.retransmissions > 0

@@ -6,11 +6,12 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from link_helpers import wait_for
 
 from drivers.arm import SerialArm
 from drivers.gripper import SerialGripper
@@ -30,20 +31,6 @@ ARM = ArmConfig()
 MOTION = MotionConfig()
 LIMITS = Limits.from_config(ARM, MOTION)
 ZERO = np.zeros(3)
-
-
-def wait_for(predicate: Callable[[], bool], timeout: float = 3.0) -> bool:
-    """Poll ``predicate`` (a ``HardwareError`` counts as not yet) for up to ``timeout`` s."""
-    deadline = time.monotonic() + timeout
-    while True:
-        try:
-            if predicate():
-                return True
-        except HardwareError:
-            pass
-        if time.monotonic() >= deadline:
-            return False
-        time.sleep(0.005)
 
 
 @dataclass
@@ -86,7 +73,10 @@ def test_drivers_implement_the_protocols(rig: Rig) -> None:
     ],
 )
 def test_setpoints_outside_the_limits_never_reach_the_firmware(
-    rig: Rig, position: tuple[float, ...], velocity: np.ndarray, acceleration: np.ndarray,
+    rig: Rig,
+    position: tuple[float, ...],
+    velocity: np.ndarray,
+    acceleration: np.ndarray,
     message: str,
 ) -> None:
     with pytest.raises(ValueError, match=message):
@@ -156,8 +146,10 @@ def test_lost_setpoints_are_filled_without_a_jump() -> None:
     ideal = IdealArm()
     faults = WireFaults(drop_rate=0.05, seed=11)
     cfg = LinkConfig(retry_interval=0.02, max_retries=10)
-    with FirmwareEmulator(ideal, limits=LIMITS, faults=faults) as emu, \
-            SerialLink(emu.device_path, cfg) as lnk:
+    with (
+        FirmwareEmulator(ideal, limits=LIMITS, faults=faults) as emu,
+        SerialLink(emu.device_path, cfg) as lnk,
+    ):
         arm = SerialArm(lnk, ARM, MOTION)
         arm.enable()
         arm.home()
@@ -206,13 +198,22 @@ def test_fault_campaign_over_setpoint_streaming() -> None:
     250 Hz: nothing outside the limits reaches the firmware, the link recovers, every fault
     ends with the arm stopped and a recorded reason, and the run completes."""
     ideal, hand = IdealArm(), IdealGripper()
-    faults = WireFaults(bit_error_rate=1e-4, drop_rate=0.01, stall_at=(0.8,), stall_duration=0.2,
-                        disconnect_at=(1.8,), disconnect_duration=0.4, seed=2024)
+    faults = WireFaults(
+        bit_error_rate=1e-4,
+        drop_rate=0.01,
+        stall_at=(0.8,),
+        stall_duration=0.2,
+        disconnect_at=(1.8,),
+        disconnect_duration=0.4,
+        seed=2024,
+    )
     n, period = 750, 1 / 250
     incidents: list[Incident] = []
     refused = attempted_bad = 0
-    with FirmwareEmulator(ideal, hand, limits=LIMITS, faults=faults) as emu, \
-            SerialLink(emu.device_path) as lnk:
+    with (
+        FirmwareEmulator(ideal, hand, limits=LIMITS, faults=faults) as emu,
+        SerialLink(emu.device_path) as lnk,
+    ):
         arm = SerialArm(lnk, ARM, MOTION)
         arm.enable()
         arm.home()
@@ -261,8 +262,9 @@ def test_simulated_robot_over_the_serial_drivers() -> None:
     from sim_drivers.robot import SimRobot
 
     robot = SimRobot.from_seed(0)
-    emu = FirmwareEmulator(robot.arm, robot.gripper, advance=robot.advance,
-                           sim_time=lambda: robot.time, limits=LIMITS)
+    emu = FirmwareEmulator(
+        robot.arm, robot.gripper, advance=robot.advance, sim_time=lambda: robot.time, limits=LIMITS
+    )
     with emu, SerialLink(emu.device_path) as lnk:
         arm, gripper = SerialArm(lnk, ARM, MOTION), SerialGripper(lnk)
         arm.enable()
@@ -274,8 +276,7 @@ def test_simulated_robot_over_the_serial_drivers() -> None:
         for k in range(1, n + 1):
             s = 0.5 - 0.5 * math.cos(math.pi * k / n)
             sd = 0.5 * math.pi / (n / 250) * math.sin(math.pi * k / n)
-            arm.send_setpoint(start + np.array([0, 0, rise * s]), np.array([0, 0, rise * sd]),
-                              ZERO)
+            arm.send_setpoint(start + np.array([0, 0, rise * s]), np.array([0, 0, rise * sd]), ZERO)
             time.sleep(0.004)
         target = start + np.array([0.0, 0.0, rise])
         assert wait_for(lambda: abs(arm.read_state().position[2] - target[2]) < 2e-4, 5.0)
