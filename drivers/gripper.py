@@ -39,8 +39,8 @@ class SerialGripper:
     def open(self) -> None:
         self.link.request(GripperOpen(), timeout=self.command_timeout)
 
-    def close(self) -> None:
-        self.link.request(GripperClose(), timeout=self.command_timeout)
+    def close(self, opening: float = 0.0) -> None:
+        self.link.request(GripperClose(min(1.0, max(0.0, opening))), timeout=self.command_timeout)
 
     def cut(self) -> None:
         self.link.request(GripperCut(), timeout=self.command_timeout)

@@ -156,6 +156,8 @@ class MsgType(enum.IntEnum):
     ACK = 0x40
     NAK = 0x41
     HELLO_REPLY = 0x42
+    SIM_STEP = 0x70
+    SIM_TIME = 0x71
 
 
 class NakCode(enum.IntEnum):
@@ -186,6 +188,10 @@ STATE_HOMED = 0x02
 STATE_ESTOP = 0x04
 STATE_FAULT = 0x08
 STATE_BERRY = 0x01  # gripper flags
+
+SIM_ADVANCE = 0x01  # SIM_STEP mode bits
+SIM_SAMPLE_ARM = 0x02
+SIM_SAMPLE_GRIPPER = 0x04
 
 
 def _text(value: str) -> bytes:
@@ -327,10 +333,29 @@ class GripperOpen(Message):
 
 @dataclass(frozen=True)
 class GripperClose(Message):
-    """Command: start closing the fingers."""
+    """Command: start closing the fingers down to ``opening`` (fraction, 0 = fully closed;
+    sent as u16 in 1/10000; an empty payload, as v1 hosts before partial closes sent it,
+    means fully closed)."""
 
     TYPE: ClassVar[MsgType] = MsgType.GRIPPER_CLOSE
     COMMAND: ClassVar[bool] = True
+    LAYOUT: ClassVar[struct.Struct] = _fixed("H")
+    opening: float = 0.0
+
+    def pack(self) -> bytes:
+        if not 0.0 <= self.opening <= 1.0:
+            raise ValueError(f"opening {self.opening} not in [0, 1]")
+        return self.LAYOUT.pack(round(self.opening * 10000))
+
+    @classmethod
+    def unpack(cls, payload: bytes) -> GripperClose:
+        if not payload:
+            return cls()
+        _check_len(cls, payload, cls.LAYOUT.size)
+        (raw,) = cls.LAYOUT.unpack(payload)
+        if raw > 10000:
+            raise FrameError("payload", f"GRIPPER_CLOSE opening {raw / 10000} > 1")
+        return cls(raw / 10000.0)
 
 
 @dataclass(frozen=True)
@@ -549,13 +574,55 @@ class Nak(Message):
         return cls(ack_seq, ack_type, code, _untext(payload, cls.LAYOUT.size))
 
 
+@dataclass(frozen=True)
+class SimStep(Message):
+    """Host -> device, command, **simulation only** (hardware-in-the-loop in lockstep, see
+    ``docs/protocol.md``): with ``SIM_ADVANCE`` in ``mode``, advance the simulated robot by
+    ``advance`` seconds (float64); then, for ``SIM_SAMPLE_ARM`` / ``SIM_SAMPLE_GRIPPER``,
+    read that device once and send its telemetry. Answered with SIM_TIME. Real firmware
+    answers NAK UNSUPPORTED."""
+
+    TYPE: ClassVar[MsgType] = MsgType.SIM_STEP
+    COMMAND: ClassVar[bool] = True
+    LAYOUT: ClassVar[struct.Struct] = _fixed("dB")
+    advance: float = 0.0
+    mode: int = 0
+
+    def pack(self) -> bytes:
+        return self.LAYOUT.pack(self.advance, self.mode)
+
+    @classmethod
+    def unpack(cls, payload: bytes) -> SimStep:
+        _check_len(cls, payload, cls.LAYOUT.size)
+        return cls(*cls.LAYOUT.unpack(payload))
+
+
+@dataclass(frozen=True)
+class SimTime(Message):
+    """Device -> host, reply to SIM_STEP ``ack_seq``: the simulated time [s] (float64)
+    after the step."""
+
+    TYPE: ClassVar[MsgType] = MsgType.SIM_TIME
+    LAYOUT: ClassVar[struct.Struct] = _fixed("Hd")
+    ack_seq: int = 0
+    sim_time: float = 0.0
+
+    def pack(self) -> bytes:
+        return self.LAYOUT.pack(self.ack_seq, self.sim_time)
+
+    @classmethod
+    def unpack(cls, payload: bytes) -> SimTime:
+        _check_len(cls, payload, cls.LAYOUT.size)
+        return cls(*cls.LAYOUT.unpack(payload))
+
+
 MESSAGE_TYPES: dict[int, type[Message]] = {
     cls.TYPE: cls
     for cls in (Hello, HelloReply, Enable, Disable, Home, Stop, GripperOpen, GripperClose,
                 GripperCut, EStop, Setpoint, Heartbeat, DeviceHeartbeat, JointStateMsg,
-                GripperStateMsg, FaultReport, Ack, Nak)
+                GripperStateMsg, FaultReport, Ack, Nak, SimStep, SimTime)
 }
-REPLY_TYPES = (Ack, Nak, HelloReply)
+REPLY_TYPES = (Ack, Nak, HelloReply, SimTime)
 
 
 # --------------------------------------------------------------------------------------

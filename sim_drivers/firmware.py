@@ -28,6 +28,19 @@ Time: the emulator's own clock is ``time.monotonic``. With ``advance`` (and idea
 it advances the simulation by however far it lags behind (setpoints advance a ``SimArm``
 by themselves).
 
+Lockstep (``lockstep=True``, for hardware-in-the-loop runs that must match a run on the
+simulated drivers exactly): the simulation never follows the wall clock. It advances only
+through what the host sends, processed in wire order: setpoints (one control period each),
+HOME / STOP (until done) and the simulation-only command SIM_STEP (``advance`` seconds).
+The emulator then reads the devices only when a SIM_STEP asks for a sample, so the
+simulation sees exactly the reads the host makes (a simulated gripper's IR noise and a
+simulated robot's polling time depend on them); its periodic and per-command telemetry
+repeat the latest sample. ``device_time`` in telemetry is then the simulated time. The
+wire itself (faults, heartbeat watchdog, retransmission) still runs on the wall clock.
+
+``device_lock``: held whenever the emulator calls into the devices (or ``advance``), so a
+host-side user of the same simulation (a simulated camera) can exclude it.
+
 :class:`WireFaults` injects faults on the wire in both directions, seeded: bit errors,
 dropped frames, stalls and scripted unplug/replug.
 """
@@ -36,9 +49,11 @@ from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import os
 import select
 import signal
+import sys
 import tempfile
 import threading
 import time
@@ -52,6 +67,9 @@ import numpy as np
 from drivers.protocol import (
     CUTTER_CODES,
     PROTOCOL_VERSION,
+    SIM_ADVANCE,
+    SIM_SAMPLE_ARM,
+    SIM_SAMPLE_GRIPPER,
     STATE_BERRY,
     STATE_ENABLED,
     STATE_ESTOP,
@@ -64,6 +82,7 @@ from drivers.protocol import (
     FaultSource,
     Frame,
     FrameDecoder,
+    GripperClose,
     GripperStateMsg,
     Hello,
     HelloReply,
@@ -72,6 +91,8 @@ from drivers.protocol import (
     Nak,
     NakCode,
     Setpoint,
+    SimStep,
+    SimTime,
     encode_frame,
 )
 from harvester.config import ArmConfig, MotionConfig
@@ -85,9 +106,11 @@ from harvester.hardware import (
     HardwareError,
     JointState,
 )
-from harvester.logs import get_logger
+from harvester.logs import configure_logging, get_logger
 
 log = get_logger(__name__)
+
+_NO_LOCK = contextlib.nullcontext()
 
 FIRMWARE_NAME = "harvester-emulator/1"
 
@@ -254,7 +277,11 @@ class FirmwareEmulator:
         config: FirmwareConfig | None = None,
         faults: WireFaults | None = None,
         record_setpoints: bool = False,
+        lockstep: bool = False,
+        device_lock: threading.RLock | None = None,
     ) -> None:
+        if lockstep and (advance is None or sim_time is None):
+            raise ValueError("lockstep needs the simulation's advance and sim_time")
         self.arm = arm
         self.gripper = gripper
         self._advance = advance
@@ -272,6 +299,12 @@ class FirmwareEmulator:
         self.violations: list[tuple[float, str, Setpoint]] = []
         self.setpoint_times: list[float] = []  # arrival times [s, monotonic] if recorded
         self.record_setpoints = record_setpoints
+        self.lockstep = lockstep
+        self.device_lock = device_lock if device_lock is not None else threading.RLock()
+        self.sim_steps = 0
+        self._last_joint: JointStateMsg | None = None  # latest sample (lockstep repeats it)
+        self._last_gripper: GripperStateMsg | None = None
+        self._enabled_hint = False  # lockstep: what the latest sample / command says
         self.received: collections.Counter[str] = collections.Counter()
         self.setpoints_applied = 0
         self.setpoints_refused = 0
@@ -376,6 +409,31 @@ class FirmwareEmulator:
     @property
     def latched_fault(self) -> str | None:
         return self._latched
+
+    def safe(self) -> bool:
+        """Whether the arm is safe with no host: e-stopped, stopped on a latched link fault
+        (the watchdog latches one once the host has been silent for the heartbeat
+        timeout), or not enabled."""
+        if self._latched is not None or self._sw_estop:
+            return True
+        if self.lockstep:
+            return not self._enabled_hint  # reading the devices would disturb the sim
+        with self.device_lock:
+            try:
+                state = self.arm.read_state()
+            except HardwareError:
+                return False
+        return not state.enabled or state.estop or state.fault is not None
+
+    def wait_safe(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` seconds until :meth:`safe` (what a host leaving relies
+        on: the firmware keeps running and its watchdog stops the arm); whether it is."""
+        deadline = time.monotonic() + timeout
+        while not self.safe():
+            if time.monotonic() >= deadline or not self.alive:
+                return self.safe()
+            time.sleep(0.005)
+        return True
 
     def now(self) -> float:
         """Seconds since the emulator started."""
@@ -541,18 +599,23 @@ class FirmwareEmulator:
             self._sw_estop = False
             release = getattr(self.arm, "release_estop", None)
             if release is not None:
-                release()
+                with self.device_lock:
+                    release()
 
     # ----- host frames ----------------------------------------------------------------
 
     def _on_bytes(self, data: bytes) -> None:
         for frame in self.decoder.feed(data):
             self._last_host = time.monotonic()
-            self.received[frame.message.TYPE.name] += 1
-            try:
-                self._on_frame(frame)
-            except Exception:
-                log.exception("firmware_frame_failed", type=frame.message.TYPE.name)
+            msg = frame.message
+            self.received[msg.TYPE.name] += 1
+            # only what touches the devices waits for them (heartbeats never do)
+            lock = self.device_lock if msg.COMMAND or isinstance(msg, Setpoint) else _NO_LOCK
+            with lock:
+                try:
+                    self._on_frame(frame)
+                except Exception:
+                    log.exception("firmware_frame_failed", type=msg.TYPE.name)
 
     def _on_frame(self, frame: Frame) -> None:
         msg = frame.message
@@ -567,7 +630,9 @@ class FirmwareEmulator:
             return
         reply = self._execute(frame.seq, msg)
         # a fresh state before the reply: when the host sees the reply, its cache is current
-        self._telemetry("gripper" if type(msg).__name__.startswith("Gripper") else "joint")
+        # (a SIM_STEP sends the samples it was asked for itself)
+        if not isinstance(msg, SimStep):
+            self._telemetry("gripper" if type(msg).__name__.startswith("Gripper") else "joint")
         encoded = self._emit(reply)
         self._replies[frame.seq] = encoded
         while len(self._replies) > self.config.reply_cache:
@@ -583,6 +648,8 @@ class FirmwareEmulator:
             self._replies.clear()
             self._last_sp_seq = None
             return HelloReply(seq, PROTOCOL_VERSION, FIRMWARE_NAME)
+        if isinstance(msg, SimStep):
+            return self._sim_step(seq, msg)
         action = self._actions().get(type(msg).__name__)
         if action is None:
             return Nak(seq, mtype, NakCode.UNSUPPORTED, f"{msg.TYPE.name} not supported")
@@ -591,8 +658,12 @@ class FirmwareEmulator:
             return Ack(seq, mtype)
         if self._sw_estop:
             return Nak(seq, mtype, NakCode.ESTOP, "emergency stop engaged")
+        g_close = self.gripper.close if self.gripper is not None else None
         try:
-            action()
+            if isinstance(msg, GripperClose) and g_close is not None:
+                g_close(msg.opening)
+            else:
+                action()
         except EmergencyStop as exc:
             return Nak(seq, mtype, NakCode.ESTOP, str(exc))
         except DeviceFault as exc:
@@ -611,7 +682,7 @@ class FirmwareEmulator:
 
         return {
             "Enable": self._enable,
-            "Disable": self.arm.disable,
+            "Disable": self._disable,
             "Home": self._home,
             "Stop": self.arm.stop,
             "GripperOpen": g.open if g is not None else no_gripper,
@@ -622,10 +693,15 @@ class FirmwareEmulator:
 
     def _enable(self) -> None:
         self.arm.enable()
+        self._enabled_hint = True
         if self._latched is not None:
             self._record(FaultSource.LINK, self._latched, active=False)
             self._latched = None
         self._last_sp_seq = None
+
+    def _disable(self) -> None:
+        self.arm.disable()
+        self._enabled_hint = False
 
     def _home(self) -> None:
         if self._latched is not None:
@@ -641,7 +717,26 @@ class FirmwareEmulator:
         else:
             self._safe_stop()
             self.arm.disable()
+        self._enabled_hint = False
         self._record(FaultSource.ESTOP, "estop_command")
+
+    def _sim_step(self, seq: int, msg: SimStep) -> Message:
+        """SIM_STEP (lockstep only): advance, sample what was asked, reply SIM_TIME."""
+        mtype = int(msg.TYPE)
+        if not self.lockstep:
+            return Nak(seq, mtype, NakCode.UNSUPPORTED, "SIM_STEP needs lockstep simulation")
+        if msg.mode & SIM_ADVANCE:
+            if not (msg.advance >= 0.0 and msg.advance <= 3600.0):
+                return Nak(seq, mtype, NakCode.BAD_PAYLOAD, f"advance {msg.advance!r} s")
+            assert self._advance is not None
+            self._advance(msg.advance)
+        self.sim_steps += 1
+        if msg.mode & SIM_SAMPLE_ARM:
+            self._sample_joint()
+        if msg.mode & SIM_SAMPLE_GRIPPER and self.gripper is not None:
+            self._sample_gripper()
+        assert self._sim_time is not None
+        return SimTime(seq, self._sim_time())
 
     def _on_setpoint(self, seq: int, sp: Setpoint) -> None:
         if self.record_setpoints:
@@ -691,12 +786,16 @@ class FirmwareEmulator:
             return
         if now - self._last_host <= self.heartbeat_timeout:
             return
-        try:
-            enabled = self.arm.read_state().enabled
-        except HardwareError:
-            enabled = True
-        if enabled:
-            self._latch("host_heartbeat_lost")
+        with self.device_lock:
+            if self.lockstep:
+                enabled = self._enabled_hint  # reading the devices would disturb the sim
+            else:
+                try:
+                    enabled = self.arm.read_state().enabled
+                except HardwareError:
+                    enabled = True
+            if enabled:
+                self._latch("host_heartbeat_lost")
 
     def _latch(self, reason: str) -> None:
         self._latched = reason
@@ -717,7 +816,7 @@ class FirmwareEmulator:
     # ----- telemetry ------------------------------------------------------------------
 
     def _sync_clock(self) -> None:
-        if self._advance is None:
+        if self._advance is None or self.lockstep:
             return
         now = time.monotonic()
         if self._sim_time is not None:
@@ -728,52 +827,80 @@ class FirmwareEmulator:
         self._last_sync = now
         self._applied_since_sync = False
 
+    def _device_time(self) -> float:
+        if self.lockstep:
+            assert self._sim_time is not None
+            return self._sim_time() - self._sim0
+        return self.now()
+
     def _telemetry(self, kind: str) -> None:
-        if kind == "joint":
-            self._sync_clock()
-            try:
-                state = self.arm.read_state()
-            except HardwareError as exc:
-                log.warning("firmware_read_failed", reason=str(exc))
+        if kind in ("joint", "gripper"):
+            if kind == "gripper" and self.gripper is None:
                 return
-            if state.fault != self._arm_fault:
-                if state.fault is not None:
-                    self._record(FaultSource.ARM, state.fault)
-                elif self._arm_fault is not None:
-                    self._record(FaultSource.ARM, self._arm_fault, active=False)
-                self._arm_fault = state.fault
-            fault = state.fault or self._latched or ""
-            estop = state.estop or self._sw_estop
-            flags = ((STATE_ENABLED if state.enabled else 0) | (STATE_HOMED if state.homed else 0)
-                     | (STATE_ESTOP if estop else 0) | (STATE_FAULT if fault else 0))
-            self._emit(JointStateMsg(self.now(), _tuple3(state.position),
-                                     _tuple3(state.velocity), flags, fault))
-        elif kind == "gripper" and self.gripper is not None:
-            self._sync_clock()
-            try:
-                r = self.gripper.read()
-            except HardwareError as exc:
-                log.warning("firmware_gripper_read_failed", reason=str(exc))
+            if self.lockstep:  # repeat the latest sample: the devices are read on request
+                last = self._last_joint if kind == "joint" else self._last_gripper
+                if last is not None:
+                    self._emit(last)
                 return
-            if r.fault != self._gripper_fault:
-                self._record(FaultSource.GRIPPER, r.fault or self._gripper_fault or "",
-                             active=r.fault is not None)
-                self._gripper_fault = r.fault
-            ir = np.zeros(3)
-            raw = np.asarray(r.ir, dtype=float).reshape(-1)[:3]
-            ir[: raw.size] = raw
-            off = np.asarray(r.berry_offset, dtype=float).reshape(2)
-            self._emit(GripperStateMsg(
-                self.now(), _tuple3(ir), (float(off[0]), float(off[1])),
-                float(r.finger_opening), STATE_BERRY if r.berry_present else 0,
-                CUTTER_CODES[r.cutter.value], r.fault or "",
-            ))
+            with self.device_lock:
+                self._sync_clock()
+                if kind == "joint":
+                    self._sample_joint()
+                else:
+                    self._sample_gripper()
         elif kind == "beat":
-            self._emit(DeviceHeartbeat(self.now(), self.decoder.accepted,
+            self._emit(DeviceHeartbeat(self._device_time(), self.decoder.accepted,
                                        self.decoder.rejected_total, self.setpoints_applied,
                                        self.setpoints_refused))
             if self._latched is not None:
                 self._emit(FaultReport(FaultSource.LINK, True, self._latched))
+
+    def _sample_joint(self) -> None:
+        """Read the arm once and send JOINT_STATE (recording fault transitions)."""
+        try:
+            state = self.arm.read_state()
+        except HardwareError as exc:
+            log.warning("firmware_read_failed", reason=str(exc))
+            return
+        if state.fault != self._arm_fault:
+            if state.fault is not None:
+                self._record(FaultSource.ARM, state.fault)
+            elif self._arm_fault is not None:
+                self._record(FaultSource.ARM, self._arm_fault, active=False)
+            self._arm_fault = state.fault
+        self._enabled_hint = bool(state.enabled)
+        fault = state.fault or self._latched or ""
+        estop = state.estop or self._sw_estop
+        flags = ((STATE_ENABLED if state.enabled else 0) | (STATE_HOMED if state.homed else 0)
+                 | (STATE_ESTOP if estop else 0) | (STATE_FAULT if fault else 0))
+        msg = JointStateMsg(self._device_time(), _tuple3(state.position),
+                            _tuple3(state.velocity), flags, fault)
+        self._last_joint = msg
+        self._emit(msg)
+
+    def _sample_gripper(self) -> None:
+        """Read the gripper once and send GRIPPER_STATE (recording fault transitions)."""
+        assert self.gripper is not None
+        try:
+            r = self.gripper.read()
+        except HardwareError as exc:
+            log.warning("firmware_gripper_read_failed", reason=str(exc))
+            return
+        if r.fault != self._gripper_fault:
+            self._record(FaultSource.GRIPPER, r.fault or self._gripper_fault or "",
+                         active=r.fault is not None)
+            self._gripper_fault = r.fault
+        ir = np.zeros(3)
+        raw = np.asarray(r.ir, dtype=float).reshape(-1)[:3]
+        ir[: raw.size] = raw
+        off = np.asarray(r.berry_offset, dtype=float).reshape(2)
+        msg = GripperStateMsg(
+            self._device_time(), _tuple3(ir), (float(off[0]), float(off[1])),
+            float(r.finger_opening), STATE_BERRY if r.berry_present else 0,
+            CUTTER_CODES[r.cutter.value], r.fault or "",
+        )
+        self._last_gripper = msg
+        self._emit(msg)
 
 
 def _tuple3(x: np.ndarray) -> tuple[float, float, float]:
@@ -877,9 +1004,9 @@ class IdealGripper:
         self.commands.append("open")
         self._target = 1.0
 
-    def close(self) -> None:
+    def close(self, opening: float = 0.0) -> None:
         self.commands.append("close")
-        self._target = 0.0
+        self._target = min(1.0, max(0.0, float(opening)))
 
     def cut(self) -> None:
         self.commands.append("cut")
@@ -945,6 +1072,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ideal", action="store_true",
                         help="serve an ideal arm and gripper instead of the simulator")
     args = parser.parse_args(argv)
+    configure_logging("auto", "info", sys.stderr)  # stdout carries only the device path
     signal.signal(signal.SIGTERM, _interrupt)  # clean up the pty path on kill too
     ready = lambda p: print(p, flush=True)  # noqa: E731
     if args.ideal:
