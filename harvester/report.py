@@ -1,0 +1,300 @@
+"""``harvester report``: the paper's tables from the attempt records.
+
+From the attempts in the database (DESIGN.md sec. 6), the figures of Xiong, Ge and From
+(2020), sec. 3.3.2:
+
+* Fig. 12, success rates per stage and for the whole process. A stage's rate counts only
+  the attempts with obstacles in that stage (occupied blocks, as
+  :func:`states.separate.obstacles` counts them: layer 4; the outer blocks of layers 3
+  and 2; layer 1), and an attempt succeeded in the stage when the stage's record says so:
+  the same rule as the ``harvester run`` summary (:func:`harvester.app.summarise`). The
+  whole process counts every finished attempt; it succeeded when the berry was delivered.
+* Table 1, the average number of obstacles in failure and success cases (per stage, over
+  the attempts of that stage's rate; for the whole process, the three stages' obstacles
+  added, over every finished attempt) and the average manipulation time of failure and
+  success cases.
+* Table 2, failure reasons by the stage they happened in (``before`` manipulation,
+  ``bottom``, ``central``, ``top``, and ``whole`` for the controller and hardware), each
+  with its share of that stage's failures and the paper's category where there is one.
+
+Attempts that did not finish (``interrupted`` by a stop, a crash or a power loss, or still
+``in_progress``) are counted apart and left out of every rate and average.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from harvester.records import AttemptRecord, AttemptStore, FailureReason, Outcome, RecordsError
+
+#: Version of the ``harvester report --json`` object.
+REPORT_SCHEMA = 1
+STAGES = ("bottom", "central", "top")
+FAILURE_STAGES = ("before", "bottom", "central", "top", "whole")
+STAGE_TITLES = {
+    "before": "before manipulation",
+    "bottom": "bottom layer",
+    "central": "central layers",
+    "top": "top layer",
+    "whole": "whole process",
+}
+
+
+class ReportError(ValueError):
+    """The report cannot be made (no database, an unusable one); one line for the CLI."""
+
+
+def stage_obstacles(record: AttemptRecord) -> dict[str, int]:
+    """Occupied blocks per stage of one attempt: from its stored occupancy, else from the
+    counts stored with its stage records."""
+    if record.occupancy is not None:
+        occ = np.asarray(record.occupancy, dtype=bool)
+        if occ.shape == (4, 3, 3):
+            outer = occ.copy()
+            outer[:, 1, 1] = False
+            return {
+                "bottom": int(occ[3].sum()),
+                "central": int(outer[1].sum() + outer[2].sum()),
+                "top": int(occ[0].sum()),
+            }
+    return {s: (record.stages[s].obstacles if s in record.stages else 0) for s in STAGES}
+
+
+def _mean(values: list[float]) -> float | None:
+    return float(np.mean(values)) if values else None
+
+
+def _rate(successes: int, attempts: int) -> float | None:
+    return successes / attempts if attempts else None
+
+
+def compute(records: Iterable[AttemptRecord]) -> dict[str, Any]:
+    """The report as plain data (the ``--json`` object)."""
+    records = list(records)
+    finished = [r for r in records if r.outcome in (Outcome.SUCCESS, Outcome.FAILURE)]
+    obstacles = {r.id: stage_obstacles(r) for r in finished}
+
+    rates: dict[str, dict[str, Any]] = {}
+    table1: dict[str, dict[str, float | None]] = {}
+    for stage in STAGES:
+        with_obstacles = [r for r in finished if obstacles[r.id][stage] > 0]
+        ok = [
+            r
+            for r in with_obstacles
+            if stage in r.stages and r.stages[stage].outcome is Outcome.SUCCESS
+        ]
+        ok_ids = {r.id for r in ok}
+        rates[stage] = {
+            "attempts": len(with_obstacles),
+            "successes": len(ok),
+            "rate": _rate(len(ok), len(with_obstacles)),
+        }
+        table1[stage] = {
+            "failure": _mean(
+                [obstacles[r.id][stage] for r in with_obstacles if r.id not in ok_ids]
+            ),
+            "success": _mean([obstacles[r.id][stage] for r in ok]),
+        }
+    picked = [r for r in finished if r.outcome is Outcome.SUCCESS]
+    failed = [r for r in finished if r.outcome is Outcome.FAILURE]
+    rates["whole"] = {
+        "attempts": len(finished),
+        "successes": len(picked),
+        "rate": _rate(len(picked), len(finished)),
+    }
+    table1["whole"] = {
+        "failure": _mean([sum(obstacles[r.id].values()) for r in failed]),
+        "success": _mean([sum(obstacles[r.id].values()) for r in picked]),
+    }
+
+    def times(rs: list[AttemptRecord]) -> float | None:
+        return _mean([r.manipulation_time_s for r in rs if r.manipulation_time_s is not None])
+
+    reasons: dict[str, dict[str, Any]] = {}
+    for stage in FAILURE_STAGES:
+        in_stage = [r for r in failed if (r.failure_stage or "whole") == stage]
+        counts = Counter(r.failure_reason or "unknown" for r in in_stage)
+        reasons[stage] = {
+            "failures": len(in_stage),
+            "reasons": {
+                name: {
+                    "count": n,
+                    "share": n / len(in_stage),
+                    "paper_category": _category(name),
+                }
+                for name, n in sorted(counts.items(), key=lambda kv: (-kv[1], kv[0]))
+            },
+        }
+    unfinished = Counter(
+        r.outcome.value for r in records if r.outcome not in (Outcome.SUCCESS, Outcome.FAILURE)
+    )
+    return {
+        "schema": REPORT_SCHEMA,
+        "attempts": len(finished),
+        "successes": len(picked),
+        "interrupted": unfinished.get(Outcome.INTERRUPTED.value, 0),
+        "in_progress": unfinished.get(Outcome.IN_PROGRESS.value, 0),
+        "runs": len({r.run_id for r in records}),
+        "success_rates": rates,
+        "mean_obstacles": table1,
+        "mean_manipulation_time_s": {"failure": times(failed), "success": times(picked)},
+        "failure_reasons": reasons,
+    }
+
+
+def _category(name: str) -> str | None:
+    try:
+        return FailureReason(name).paper_category
+    except ValueError:
+        return None
+
+
+def load(db: str | Path, runs: list[int] | None = None) -> list[AttemptRecord]:
+    """The attempt records of ``db`` (of the given runs only, if any)."""
+    path = Path(db)
+    if not path.is_file():
+        raise ReportError(f"{db}: no such attempt database")
+    try:
+        with AttemptStore(path) as store:
+            records = store.attempts()
+    except RecordsError as exc:
+        raise ReportError(str(exc)) from None
+    if runs:
+        records = [r for r in records if r.run_id in set(runs)]
+    return records
+
+
+def _pct(rate: float | None) -> str:
+    return "-" if rate is None else f"{100 * rate:.1f} %"
+
+
+def _num(value: float | None, fmt: str = ".1f") -> str:
+    return "-" if value is None else format(value, fmt)
+
+
+def format_report(rep: dict[str, Any], title: str = "harvest report") -> str:
+    """The report for a person: the three tables, laid out like the paper's."""
+    out = [title, "=" * len(title)]
+    extra = []
+    if rep["interrupted"]:
+        extra.append(f"{rep['interrupted']} interrupted")
+    if rep["in_progress"]:
+        extra.append(f"{rep['in_progress']} in progress")
+    out.append(
+        f"{rep['attempts']} finished attempts in {rep['runs']} runs"
+        + (f" ({', '.join(extra)}: not counted)" if extra else "")
+    )
+    out.append("")
+    out.append("Success rates (Fig. 12; a stage counts the attempts with obstacles in it)")
+    out.append(f"  {'stage':<16s} {'successes':>9s} {'attempts':>9s} {'rate':>9s}")
+    for stage in (*STAGES, "whole"):
+        s = rep["success_rates"][stage]
+        out.append(
+            f"  {STAGE_TITLES[stage]:<16s} {s['successes']:>9d} {s['attempts']:>9d} "
+            f"{_pct(s['rate']):>9s}"
+        )
+    out.append("")
+    out.append("Average number of obstacles and manipulation time (Table 1)")
+    out.append(f"  {'':<26s} {'failure cases':>14s} {'success cases':>14s}")
+    for stage in (*STAGES, "whole"):
+        m = rep["mean_obstacles"][stage]
+        out.append(
+            f"  {'obstacles, ' + STAGE_TITLES[stage]:<26s} "
+            f"{_num(m['failure']):>14s} {_num(m['success']):>14s}"
+        )
+    t = rep["mean_manipulation_time_s"]
+    out.append(
+        f"  {'manipulation time, s':<26s} {_num(t['failure']):>14s} {_num(t['success']):>14s}"
+    )
+    out.append("")
+    out.append("Failure reasons by stage (Table 2)")
+    any_failure = False
+    for stage in FAILURE_STAGES:
+        r = rep["failure_reasons"][stage]
+        if not r["failures"]:
+            continue
+        any_failure = True
+        plural = "failure" if r["failures"] == 1 else "failures"
+        out.append(f"  {STAGE_TITLES[stage]} ({r['failures']} {plural})")
+        for name, v in r["reasons"].items():
+            cat = f"  [paper {v['paper_category']}]" if v["paper_category"] else ""
+            out.append(f"    {name:<22s} {v['count']:>5d} {100 * v['share']:>7.1f} %{cat}")
+    if not any_failure:
+        out.append("  (no failures)")
+    return "\n".join(out)
+
+
+def draw_success_rates(rep: dict[str, Any], path: str | Path, title: str | None = None) -> Path:
+    """The success rates as a bar chart (PNG), like the paper's Fig. 12."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    stages = (*STAGES, "whole")
+    labels = ["bottom layer", "central layers", "top layer", "whole process"]
+    rates = [rep["success_rates"][s]["rate"] for s in stages]
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=100)
+    try:
+        heights = [0.0 if r is None else 100.0 * r for r in rates]
+        bars = ax.bar(labels, heights, color=["#6a9f58", "#4f7fb0", "#c0504d", "#7f6084"])
+        for bar, stage, r in zip(bars, stages, rates, strict=True):
+            s = rep["success_rates"][stage]
+            text = "n/a" if r is None else f"{100 * r:.1f} %"
+            ax.annotate(
+                f"{text}\n{s['successes']}/{s['attempts']}",
+                (bar.get_x() + bar.get_width() / 2, bar.get_height()),
+                ha="center",
+                va="bottom",
+                fontsize=9,
+            )
+        ax.set_ylim(0, 115)
+        ax.set_ylabel("success rate (%)")
+        ax.set_title(title or f"Success rates ({rep['attempts']} attempts)")
+        ax.spines[["top", "right"]].set_visible(False)
+        fig.tight_layout()
+        out = Path(path)
+        fig.savefig(out, format="png")
+    finally:
+        plt.close(fig)
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# Command line
+# --------------------------------------------------------------------------------------
+
+
+def add_subcommands(sub: Any) -> None:
+    import argparse
+
+    p = sub.add_parser(
+        "report",
+        help="the paper's tables (Fig. 12, Tables 1 and 2) from the attempt records",
+    )
+    p.add_argument("--config", metavar="FILE", default=argparse.SUPPRESS)
+    p.add_argument("--db", default="harvest.db", help="attempt database (SQLite)")
+    p.add_argument("--run", type=int, action="append", help="only this run (repeatable)")
+    p.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    p.add_argument("--png", metavar="FILE", help="also draw the success rates as a bar chart")
+    p.set_defaults(func=_report_command)
+
+
+def _report_command(args: Any, config: Any) -> int:
+    import json
+
+    rep = compute(load(args.db, args.run))
+    if args.json:
+        print(json.dumps(rep, sort_keys=True))
+    else:
+        print(format_report(rep, f"harvest report: {args.db}"))
+    if args.png:
+        path = draw_success_rates(rep, args.png)
+        if not args.json:
+            print(f"\nsuccess-rate chart: {path}")
+    return 0
