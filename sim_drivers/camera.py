@@ -55,7 +55,11 @@ COLOURS: dict[str, tuple[float, float, float]] = {
     "gripper": (0.88, 0.88, 0.86),
 }
 SPECULAR = {"ripe": 0.35, "white": 0.2, "green": 0.2, "table": 0.3, "tube": 0.25,
-            "gripper": 0.2}
+            "gripper": 0.2, "marker": 0.2}
+#: the calibration marker (:meth:`SimCamera.mount_marker`): a blue nothing else on the bench
+#: has (``calibration.marker.marker_mask`` finds it)
+MARKER_COLOUR = (0.05, 0.30, 0.95)
+ID_MARKER = 4  # instance id of the marker's pixels (scene objects start at 100)
 BACKGROUND = np.array([32, 32, 36], dtype=np.uint8)  # the robot's dark enclosure
 _RGB = np.dtype("V3")  # one pixel's three bytes, to gather and scatter colours at once
 
@@ -267,6 +271,60 @@ class SimCamera:
         for body in w.finger_body:
             parts.append(_Part(*finger, "gripper", ID_GRIPPER, _const(body)))
         return parts
+
+    # ----- calibration marker ---------------------------------------------------------
+
+    def mount_marker(self, diameter: float, offset: tuple[float, float, float]) -> None:
+        """Draw a calibration ball of ``diameter`` [m] carried by the gripper, its centre at
+        ``offset`` [m] from the tool point in the tool frame (``z`` up, ``x`` and ``y``
+        turning with the tool's yaw ``q1 + q2``), in :data:`MARKER_COLOUR` with instance id
+        :data:`ID_MARKER`. It is drawn only (no physics). Mounting again replaces it;
+        without a marker nothing about the rendering changes."""
+        if not 0 < diameter < 0.5:
+            raise ValueError(f"marker diameter must be in (0, 0.5) m, got {diameter}")
+        self.unmount_marker()
+        self._base_dyn = (self._dyn_parts, self._tri_colour, self._tri_instance,
+                          self._tri_spec)
+        v, f = _sphere(diameter / 2)
+        local = np.asarray(offset, dtype=float).reshape(3) + (
+            0.0, 0.0, self.params.gripper.pivot_below_tool)  # the gripper body's origin
+        part = _Part(v + local, f, "marker", ID_MARKER, _const(self.world.gripper_body))
+        colour = np.tile(np.array(MARKER_COLOUR, np.float32), (len(f), 1))
+        self._set_dynamic(
+            self._dyn_parts + [part],
+            np.concatenate([self._tri_colour, colour]),
+            np.concatenate([self._tri_instance, np.full(len(f), ID_MARKER, np.int32)]),
+            np.concatenate([self._tri_spec, np.full(len(f), SPECULAR["marker"], np.float32)]),
+        )
+
+    def unmount_marker(self) -> None:
+        """Stop drawing the calibration marker (if one is mounted)."""
+        base = getattr(self, "_base_dyn", None)
+        if base is not None:
+            self._base_dyn = None
+            self._set_dynamic(*base)
+
+    def _set_dynamic(self, parts: list[_Part], tri_colour: np.ndarray,
+                     tri_instance: np.ndarray, tri_spec: np.ndarray) -> None:
+        """Swap the moving parts and the per-triangle tables (the static bench frame and
+        its triangle indices stay valid: static triangles come first)."""
+        self._dyn_parts = parts
+        self._dyn_local = np.concatenate([p.verts for p in parts]).astype(np.float32)
+        self._dyn_part_of_vert = np.concatenate(
+            [np.full(len(p.verts), i) for i, p in enumerate(parts)])
+        self._dyn_vert_off = np.cumsum([0] + [len(p.verts) for p in parts])
+        self._dyn_tris = np.concatenate(
+            [p.tris + self._dyn_vert_off[i] for i, p in enumerate(parts)]).astype(np.uint32)
+        self._tri_colour, self._tri_instance, self._tri_spec = tri_colour, tri_instance, tri_spec
+        n_tris = len(tri_instance)
+        h, w = self.config.height, self.config.width
+        table = np.empty((n_tris + h * w, 3), np.uint8)
+        table[:self._n_static_tris] = self._rgb_table[:self._n_static_tris]
+        table[n_tris:] = self._rgb_table[-h * w:]
+        self._rgb_table = table
+        self._rgb_table_v = table.view(_RGB).ravel()
+        self._inst_table = np.concatenate([tri_instance, self._face_instance])
+        self._last_hits = None
 
     # ----- rendering ------------------------------------------------------------------
 
@@ -683,6 +741,13 @@ def _shade(verts: np.ndarray, tris: np.ndarray, colour: np.ndarray, spec: np.nda
     light = 0.28 + 0.72 * cosang
     out = colour * light[:, None] + (spec * cosang**24)[:, None]
     return (np.clip(out, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+
+
+def _sphere(radius: float, sides: int = 64, rings: int = 33) -> tuple[np.ndarray, np.ndarray]:
+    """A UV sphere about the origin (fine enough that its facets sit within 0.03 mm of the
+    true surface for a 20 mm radius)."""
+    th = np.linspace(0.0, math.pi, rings)
+    return meshes.revolve(radius * np.cos(th), radius * np.sin(th), sides)
 
 
 def _const(body: int) -> Callable[[], int]:
