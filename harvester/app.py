@@ -7,9 +7,12 @@ A backend is a callable ``create(config, **options) -> harvester.hardware.Device
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.metadata
+import threading
 from collections import Counter
 from collections.abc import Callable
+from contextlib import nullcontext
 from pathlib import Path
 from typing import Any
 
@@ -86,6 +89,19 @@ def format_summary(summary: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def with_calibration(config: Config, devices: Devices) -> Devices:
+    """``devices`` with the camera-to-arm transform of ``camera.calibration_file`` (when
+    set; a bad file raises ``calibration.files.CalibrationError``, a ``ConfigError``)."""
+    path = config.camera.calibration_file
+    if not path:
+        return devices
+    from calibration.files import check_intrinsics, load_calibration
+
+    cal = load_calibration(path)
+    check_intrinsics(cal, devices.camera.intrinsics, path)
+    return dataclasses.replace(devices, camera_to_arm=cal.camera_to_arm)
+
+
 def run_harvest(
     config: Config,
     *,
@@ -94,25 +110,45 @@ def run_harvest(
     db: str | Path = "harvest.db",
     options: dict[str, Any] | None = None,
     on_enter: Callable[[str, Context], None] | None = None,
+    store: AttemptStore | None = None,
+    stop: threading.Event | None = None,
+    before_motion: Callable[[Context, np.ndarray], None] | None = None,
+    on_start: Callable[[Context], None] | None = None,
+    on_finish: Callable[[Context, str], None] | None = None,
 ) -> dict[str, Any]:
-    """Harvest one plant section; the summary."""
+    """Harvest one plant section; the summary.
+
+    The daemon and the debug mode hook in here: ``store`` is an open attempt database to
+    use (and leave open) instead of opening ``db``; ``stop`` becomes the context's stop
+    request; ``before_motion`` its motion hook; ``on_start(ctx)`` runs before the machine
+    and ``on_finish(ctx, final_state)`` after it, both with the devices still open."""
     name = backend or config.backend.name
     log = get_logger("harvester.run")
     devices = load_backend(name)(config, **(options or {}))
     pol = get_policy(policy)
     try:
-        with AttemptStore(db) as store:
+        devices = with_calibration(config, devices)
+        with nullcontext(store) if store is not None else AttemptStore(db) as store:
             interrupted = store.mark_interrupted()
             if interrupted:
                 log.warning("interrupted_attempts_marked", attempts=interrupted)
             run_id = store.start_run(devices.name, pol.name, dict(options or {}))
             ctx = Context.create(config, devices, pol, store, run_id, log)
+            if stop is not None:
+                ctx.stop_requested = stop
+            ctx.before_motion = before_motion
+            if on_start is not None:
+                on_start(ctx)
             machine = HarvestMachine(ctx, on_enter)
             final = machine.run()
+            if on_finish is not None:
+                on_finish(ctx, final)
     finally:
         devices.close()
     summary = summarise(ctx.results)
     summary.update(backend=devices.name, policy=pol.name, final_state=final, run_id=run_id)
+    if "interrupted" in ctx.history:
+        summary["interrupted"] = True
     if ctx.fault:
         summary["fault"] = ctx.fault
     return summary

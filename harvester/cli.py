@@ -128,6 +128,17 @@ def _run(args: argparse.Namespace, config: Config) -> int:
 
     configure_logging(config.logging.format, config.logging.level, sys.stderr)
     options = {"seed": args.seed, "cultivar": args.cultivar}
+    if args.port:  # the serial backend's port (overrides serial.arm_port)
+        options["port"] = args.port
+    if args.scenario:
+        from sim_drivers.scenarios import SCENARIOS
+
+        if args.scenario not in SCENARIOS:
+            raise UsageError(
+                f"--scenario: unknown scenario {args.scenario!r} "
+                f"(known: {', '.join(sorted(SCENARIOS))})"
+            )
+        options["scenario"] = args.scenario
 
     def progress(state: str, ctx) -> None:
         attempt = None if ctx.attempt is None else ctx.attempt.record_id
@@ -182,11 +193,59 @@ def _sim_firmware(args: argparse.Namespace, config: Config) -> int:
     return int(firmware.main(argv) or 0)
 
 
+def _evaluate(args: argparse.Namespace, config: Config) -> int:
+    import json
+    from pathlib import Path
+
+    from harvester.evaluation.harvest import (
+        aggregate,
+        default_workers,
+        format_comparison,
+        run_evaluation,
+        to_json,
+    )
+
+    if args.scenes < 1:
+        raise UsageError(f"--scenes: expected at least 1, got {args.scenes}")
+    policies = args.policy or ["paper", "none"]
+    seeds = list(range(args.first_seed, args.first_seed + args.scenes))
+    workers = args.workers or default_workers()
+    print(
+        f"evaluating {', '.join(policies)} on {len(seeds)} {args.cultivar} scenes "
+        f"with {workers} workers ...",
+        file=sys.stderr, flush=True,
+    )
+    def progress(job, attempts) -> None:
+        picked = sum(a.success for a in attempts)
+        print(f"  {job.policy} seed {job.seed}: {picked}/{len(attempts)} picked",
+              file=sys.stderr, flush=True)
+
+    attempts = run_evaluation(args.cultivar, seeds, policies, config, workers, progress)
+    figures = {p: aggregate(a) for p, a in attempts.items()}
+    print(format_comparison(args.cultivar, seeds, figures))
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        path = out / "results.json"
+        path.write_text(json.dumps(to_json(args.cultivar, seeds, config, attempts), indent=1))
+        print(f"results: {path}", file=sys.stderr)
+    return 0
+
+
 def _diagram(args: argparse.Namespace, config: Config) -> int:
     from states.machine import mermaid  # the application layer may use the states package
 
     print(mermaid())
     return 0
+
+
+def _operations(sub: argparse._SubParsersAction) -> None:
+    """``daemon``, ``control``, ``debug``, ``report`` and ``plot``: each module adds its own
+    subcommands (harvester/daemon.py, debug.py, report.py, plot.py)."""
+    from harvester import cli_calibrate, daemon, debug, plot, report
+
+    for module in (daemon, debug, report, plot, cli_calibrate):
+        module.add_subcommands(sub)
 
 
 # --------------------------------------------------------------------------------------
@@ -239,8 +298,17 @@ def build_parser() -> argparse.ArgumentParser:
     p_run.add_argument("--backend", help="hardware backend (default: backend.name, 'sim')")
     p_run.add_argument("--cultivar", default="murano", help="simulated cultivar profile")
     p_run.add_argument("--seed", type=int, default=1, help="simulated scene seed")
+    p_run.add_argument(
+        "--scenario", help="a hand-built simulated scene instead (see sim_drivers/scenarios.py)"
+    )
     p_run.add_argument("--policy", default="paper", choices=("paper", "none"))
     p_run.add_argument("--db", default="harvest.db", help="attempt database (SQLite)")
+    p_run.add_argument(
+        "--port",
+        metavar="PATH",
+        help="serial backend: the arm's (and gripper's) device path or pyserial URL "
+        "(overrides serial.arm_port)",
+    )
     p_run.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p_run.set_defaults(func=_run)
 
@@ -267,10 +335,27 @@ def build_parser() -> argparse.ArgumentParser:
     p_fw.add_argument("--cultivar", default="murano")
     p_fw.set_defaults(func=_sim_firmware)
 
+    p_eval = sub.add_parser(
+        "evaluate",
+        help="the paper's comparison in simulation: policies side by side on seeded scenes",
+    )
+    p_eval.add_argument("--config", metavar="FILE", default=argparse.SUPPRESS)
+    p_eval.add_argument("--cultivar", default="murano", help="simulated cultivar profile")
+    p_eval.add_argument("--scenes", type=int, default=20, help="number of scenes (seeds)")
+    p_eval.add_argument("--first-seed", type=int, default=1, help="first scene seed")
+    p_eval.add_argument(
+        "--policy", action="append", choices=("paper", "none"),
+        help="policy to run (repeatable; default: paper and none)",
+    )
+    p_eval.add_argument("--workers", type=int, default=None, help="parallel processes")
+    p_eval.add_argument("--out", metavar="DIR", help="write results.json there")
+    p_eval.set_defaults(func=_evaluate)
+
     p_diagram = sub.add_parser(
         "diagram", help="print the harvest state machine as a Mermaid diagram (from the code)"
     )
     p_diagram.set_defaults(func=_diagram)
+    _operations(sub)
     return parser
 
 

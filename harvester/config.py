@@ -67,24 +67,33 @@ class SeparationParams:
     n_up: int = _field(5, "intermediate heights of the upward zig-zag per layer", ge=1, le=50)
     l: float = _field(0.050, "drag distance (norm of D_drag)", unit="m", gt=0, le=0.2)  # noqa: E741
     dz: float = _field(
-        0.010, "rise during the drag step and again during the push-back", unit="m", ge=0, le=0.1
+        0.005, "rise during the drag step and again during the push-back", unit="m", ge=0, le=0.1
     )
     swallow_rise: float = _field(
-        0.030,
-        "after layer 2, how far above the target's top the open fingertips rise to enclose "
-        "it: the berry then sits below the closing finger tips, above the palm, at the IR "
-        "sensors, and its peduncle crosses the cutter (for a cup 71 mm deep, IR 40 mm and "
-        "the converging finger tips 22 mm below the tool point)",
+        0.020,
+        "cutting height: how far above the target's top the open fingertips are when the "
+        "fingers close (a drag climbs its last 2 dz); the cutter, 6 mm below them, then cuts "
+        "the peduncle about 14 mm above the calyx, close to the berry's axis; the berry "
+        "hangs above the palm (71 mm below) and the IR sensors (40 mm below) see it",
         unit="m",
         ge=0,
         le=0.1,
     )
     push_depth: float = _field(
-        0.5,
-        "how far below the target's bottom the fingertips push in layer 4, "
-        "as a fraction of the target height",
+        0.1,
+        "how far below the target's bottom the fingertips push in layer 4, as a fraction "
+        "of the target height: just below it, so the finger walls (not the open mouth, "
+        "which would scoop the obstacles up) sweep layer 4 (paper sec. 3.3.3)",
         ge=0,
         le=2.0,
+    )
+    drag_opening: float = _field(
+        0.3,
+        "finger opening (fraction) held during the in-hand drag and push-back: the berry "
+        "cannot slip out between the fingers and the narrowed mouth leaves the upper "
+        "obstacles outside; the fingers close fully for the cut",
+        ge=0,
+        le=1.0,
     )
     approach_clearance: float = _field(
         0.020, "entry height below the bottom of layer 4", unit="m", ge=0, le=0.3
@@ -234,10 +243,54 @@ class CameraConfig:
     cy: float = _field(360.0, "principal point y", unit="px")
     min_depth: float = _field(0.10, "nearest valid depth", unit="m", gt=0)
     max_depth: float = _field(2.0, "farthest valid depth", unit="m", gt=0)
+    calibration_file: str = _field(
+        "",
+        "calibration file (harvester calibrate extrinsics) whose camera-to-arm transform the "
+        "controller uses; empty: the backend's own (nominal mount, or the simulator's)",
+    )
 
     def _cross_check(self) -> Iterator[tuple[str, str]]:
         if not self.min_depth < self.max_depth:
             yield "min_depth", "must be below max_depth"
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    """The extrinsic calibration routine (``harvester calibrate``): a ball marker held by
+    the gripper is moved through poses in a box of tool points in front of the plants."""
+
+    marker_diameter: float = _field(0.040, "marker ball diameter", unit="m", gt=0, lt=0.5)
+    marker_offset: tuple[float, float, float] = _field(
+        (0.0, 0.0, 0.08),
+        "marker centre relative to the tool point (tool frame: z up, x/y turn with the yaw)",
+        unit="m",
+        ge=-0.5,
+        le=0.5,
+    )
+    poses: int = _field(16, "poses of the extrinsic routine", ge=4, le=200)
+    check_poses: int = _field(5, "fresh poses of 'calibrate check'", ge=1, le=200)
+    volume_min: tuple[float, float, float] = _field(
+        (-0.12, 0.20, 0.10), "lowest corner of the box of tool points visited", unit="m"
+    )
+    volume_max: tuple[float, float, float] = _field(
+        (0.12, 0.32, 0.22), "highest corner of the box of tool points visited", unit="m"
+    )
+    tolerance: float = _field(
+        0.002, "largest residual RMS a calibration may have to be saved or pass a check",
+        unit="m", gt=0, le=0.1,
+    )
+    outlier_threshold: float = _field(
+        0.005, "a pose whose residual exceeds this is an outlier, left out of the fit",
+        unit="m", gt=0, le=0.1,
+    )
+    settle_s: float = _field(
+        0.3, "wait after each move before the frame is taken", unit="s", ge=0, le=10
+    )
+
+    def _cross_check(self) -> Iterator[tuple[str, str]]:
+        for i in range(3):
+            if not self.volume_min[i] < self.volume_max[i]:
+                yield "volume_min", f"element {i} must be below volume_max[{i}]"
 
 
 @dataclass(frozen=True)
@@ -318,6 +371,42 @@ class BackendConfig:
 
 
 @dataclass(frozen=True)
+class SerialConfig:
+    """The serial backend: the arm's and the gripper's controllers on serial ports (wire
+    protocol in ``docs/protocol.md``) and the RealSense camera."""
+
+    arm_port: str = _field("", "arm controller's device path or pyserial URL (empty: backend.port)")
+    gripper_port: str = _field(
+        "", "gripper controller's device path or pyserial URL (empty: the arm's port)"
+    )
+    baudrate: int = _field(1_000_000, "line speed", unit="baud", ge=1200, le=20_000_000)
+    heartbeat_timeout: float = _field(
+        0.25,
+        "host silence after which the firmware stops the arm (sent in HELLO)",
+        unit="s",
+        ge=0.1,
+        le=60,
+    )
+    command_timeout: float = _field(
+        1.0, "longest wait for the reply to a short command", unit="s", gt=0, le=60
+    )
+    connect_timeout: float = _field(
+        2.0, "longest wait for the first telemetry after opening a port", unit="s", gt=0, le=60
+    )
+    camera_serial: str = _field("", "RealSense serial number (empty: the first camera found)")
+    camera_position: tuple[float, float, float] = _field(
+        (0.0, -0.05, 0.15), "camera position in the arm frame (nominal mount)", unit="m"
+    )
+    camera_pitch: float = _field(
+        math.radians(20.0),
+        "camera pitch up from the horizontal, looking along +y (nominal mount)",
+        unit="rad",
+        ge=-math.pi / 2,
+        le=math.pi / 2,
+    )
+
+
+@dataclass(frozen=True)
 class LoggingConfig:
     """Structured logs: JSON for the daemon, readable in a terminal."""
 
@@ -339,9 +428,11 @@ class Config:
     motion: MotionConfig = field(default_factory=MotionConfig)
     gripper: GripperConfig = field(default_factory=GripperConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
     perception: PerceptionConfig = field(default_factory=PerceptionConfig)
     harvest: HarvestConfig = field(default_factory=HarvestConfig)
     backend: BackendConfig = field(default_factory=BackendConfig)
+    serial: SerialConfig = field(default_factory=SerialConfig)
     logging: LoggingConfig = field(default_factory=LoggingConfig)
 
 

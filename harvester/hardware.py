@@ -126,8 +126,10 @@ class Gripper(Protocol):
     def open(self) -> None:
         """Start opening the fingers (non-blocking; watch ``read``)."""
 
-    def close(self) -> None:
-        """Start closing the fingers (non-blocking; watch ``read``)."""
+    def close(self, opening: float = 0.0) -> None:
+        """Start closing the fingers down to ``opening`` (fraction: 0 fully closed, the
+        default; a larger value is a partial close that holds there), non-blocking; watch
+        ``read``. Fingers that meet an obstacle stop short."""
 
     def cut(self) -> None:
         """Start a cut of whatever peduncle is in the cutter slot (non-blocking)."""

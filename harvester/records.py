@@ -27,7 +27,9 @@ import numpy as np
 SCHEMA_VERSION = 1
 
 #: The separation stages of the paper, and the whole process.
-STAGES = ("bottom", "central", "top", "whole")
+#: Stages with a recorded outcome: ``align`` (closed-loop alignment; its detail holds the
+#: corrections), the paper's three separation stages, and the whole attempt.
+STAGES = ("align", "bottom", "central", "top", "whole")
 
 
 class FailureReason(enum.Enum):
@@ -52,6 +54,7 @@ class FailureReason(enum.Enum):
     DRIVER_FAULT = "driver_fault"
     EMERGENCY_STOP = "emergency_stop"
     INTERRUPTED = "interrupted"
+    OPERATOR_ABORT = "operator_abort"  # the engineer aborted the attempt (debug mode)
 
     @property
     def paper_category(self) -> str | None:

@@ -7,13 +7,27 @@ from __future__ import annotations
 
 from harvester.config import Config
 from harvester.hardware import Devices
+from sim_drivers import scenarios
 from sim_drivers.robot import SimRobot
 
 
-def create(config: Config, *, seed: int = 0, cultivar: str = "murano", **_: object) -> Devices:
-    """The simulated robot of scene ``seed`` of ``cultivar`` as :class:`Devices`; its
+def create(
+    config: Config,
+    *,
+    seed: int = 0,
+    cultivar: str = "murano",
+    scenario: str | None = None,
+    **_: object,
+) -> Devices:
+    """The simulated robot of scene ``seed`` of ``cultivar`` (or of the hand-built
+    ``scenario``, see :mod:`sim_drivers.scenarios`) as :class:`Devices`; its
     :class:`SimRobot` (ground truth included) is in ``extra["robot"]``."""
-    robot = SimRobot.from_seed(seed, cultivar, config)
+    if scenario:
+        robot = SimRobot.from_scene(scenarios.scenario(scenario), config, seed=seed)
+        name = f"sim:scenario:{scenario}"
+    else:
+        robot = SimRobot.from_seed(seed, cultivar, config)
+        name = f"sim:{cultivar}:{seed}"
     return Devices(
         arm=robot.arm,
         gripper=robot.gripper,
@@ -21,6 +35,6 @@ def create(config: Config, *, seed: int = 0, cultivar: str = "murano", **_: obje
         camera_to_arm=robot.camera_to_arm,
         clock=lambda: robot.time,
         sleep=robot.advance,
-        name=f"sim:{cultivar}:{seed}",
+        name=name,
         extra={"robot": robot},
     )

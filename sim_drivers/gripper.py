@@ -1,7 +1,8 @@
 """The simulated gripper (a :class:`harvester.hardware.Gripper`).
 
 * Fingers: ``open``/``close`` start a sweep of every finger at ``1 / open_time_s`` (or
-  ``close_time_s``) of the full range per second of simulated time. A closing finger
+  ``close_time_s``) of the full range per second of simulated time; ``close(opening)``
+  stops the sweep at that opening fraction (a partial close). A closing finger
   whose contact force reaches the motor's stall force
   (:attr:`~sim_drivers.params.GripperGeometry.stall_force`) stops there: an obstacle in
   its way (e.g. a second berry captured with the target) leaves the fingers not fully
@@ -57,7 +58,8 @@ class SimGripper:
         self.faults = faults
         self._rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x6219]))
         self.opening = np.ones(geometry.finger_count)  # 1 open, 0 closed
-        self.target = 1.0
+        self.target = 1.0  # the opening the fingers move to
+        self._closing = False
         self._delay = 0.0
         self.cutter = CutterState.IDLE
         self._cut_left = 0.0
@@ -72,12 +74,14 @@ class SimGripper:
     def open(self) -> None:
         self.world.release()  # what the closed cup held falls out as the fingers open
         self.target = 1.0
+        self._closing = False
         self._delay = self.faults.gripper_delay
         self.blocked[:] = False
         self._still = None
 
-    def close(self) -> None:
-        self.target = 0.0
+    def close(self, opening: float = 0.0) -> None:
+        self.target = min(1.0, max(0.0, float(opening)))
+        self._closing = True
         self._delay = self.faults.gripper_delay
         self.blocked[:] = False
         self._still = None
@@ -123,14 +127,14 @@ class SimGripper:
 
     def _feels_force(self) -> bool:
         """Closing with a finger contact in the last step (which may stall a finger)."""
-        return self.target <= 0.5 and (self.world._finger_dirty or self._stall_at_zero)
+        return self._closing and (self.world._finger_dirty or self._stall_at_zero)
 
     def _move_fingers(self, dt: float) -> None:
         """One step of the finger sweep. When the fingers are fully open (opening) or every
         finger is closed or stalled with no contact force on it (closing), later steps
         would not change them: ``self._still`` then marks ``opening`` as settled so those
         steps are skipped; a contact force (closing) or a new command clears it."""
-        if self.target > 0.5:
+        if not self._closing:
             new = np.minimum(1.0, self.opening + dt / self.config.open_time_s)
             self.opening = new
             if new.min() >= 1.0:
@@ -143,9 +147,10 @@ class SimGripper:
         for k in range(len(self.opening)):
             if force[k] >= g.stall_force or depth[k] > g.stall_penetration:
                 self.blocked[k] = True
-            if not self.blocked[k]:
-                self.opening[k] = max(0.0, self.opening[k] - dt / self.config.close_time_s)
-                if self.opening[k] > 0.0:
+            if not self.blocked[k] and self.opening[k] > self.target:
+                step = dt / self.config.close_time_s
+                self.opening[k] = max(self.target, self.opening[k] - step)
+                if self.opening[k] > self.target:
                     moving = True
         if not moving:
             self._still = self.opening

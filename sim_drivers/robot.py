@@ -8,10 +8,11 @@ has settled):
   latency (plus an injected delay);
 * ``SimRobot.advance(dt)`` advances by ``dt`` for idle waits (e.g. while the gripper
   closes);
-* a polling loop of reads (``arm.read_state``, ``gripper.read``) with nothing else in
-  between also lets time pass: the second and later consecutive reads each advance one
-  control period, as polling a real device over a link takes time. A read right after a
-  setpoint costs nothing, so streaming at the control rate is not slowed down.
+* a polling loop of reads also lets time pass: reading the same device (``arm.read_state``
+  or ``gripper.read``) again with no time passed since its last read advances one control
+  period, as polling a real device over a link takes time. One read of each device per
+  control cycle (a setpoint, the arm state, the gripper monitor) costs nothing, so
+  monitored streaming runs at the control rate.
 
 Each physics step (``PhysicsParams.timestep``) first moves the servos and the fingers, then
 places the gripper body at ``fk(q)``, then steps MuJoCo. (Stretches in which the gripper
@@ -68,25 +69,29 @@ class SimRobot:
         def advance(dt: float) -> None:
             holder["robot"].advance(dt)
 
-        def poll() -> None:
-            holder["robot"]._poll()
+        def poll_arm() -> None:
+            holder["robot"]._poll("arm")
+
+        def poll_gripper() -> None:
+            holder["robot"]._poll("gripper")
 
         def clock() -> float:
             return world.time
 
         arm = SimArm(config.arm, config.motion, params.servo, advance, clock, faults, fk=fk,
-                     on_read=poll)
+                     on_read=poll_arm)
         gripper = SimGripper(world, config.gripper, params.gripper, clock, faults, seed=seed,
-                             on_read=poll)
+                             on_read=poll_gripper)
         camera = SimCamera(world, config.camera, params, seed=seed, on_capture=advance)
         camera.faults = faults
         robot = cls(world, arm, gripper, camera, GroundTruth(world, gripper), faults, config,
                     params)
         holder["robot"] = robot
-        robot._reads_since_advance = 0
+        robot._read_since_advance = set()
         robot._quiet_wait = 0
         robot._fk_q = None
         robot._fk_tool = (0.0, 0.0, 0.0)
+        robot.marker = None
         robot._place_gripper()
         world.contacts.hits.clear()
         return robot
@@ -107,6 +112,20 @@ class SimRobot:
     def camera_to_arm(self) -> Transform:
         """The true camera-to-arm transform."""
         return self.camera.camera_to_arm
+
+    def mount_marker(self, diameter: float = 0.040,
+                     offset: tuple[float, float, float] = (0.0, 0.0, 0.08)) -> None:
+        """Mount the calibration marker: a blue ball of ``diameter`` [m] held by the
+        gripper with its centre at ``offset`` [m] from the tool point (tool frame: ``z``
+        up, ``x``/``y`` turning with the tool yaw). Only the camera sees it (no physics).
+        ``marker`` holds ``(diameter, offset)`` while mounted."""
+        self.camera.mount_marker(diameter, offset)
+        self.marker = (float(diameter), tuple(float(v) for v in offset))
+
+    def unmount_marker(self) -> None:
+        """Take the calibration marker off again."""
+        self.camera.unmount_marker()
+        self.marker = None
 
     def ready(self) -> None:
         """Enable and home the arm (what a controller does at start-up)."""
@@ -152,7 +171,7 @@ class SimRobot:
             self._place_gripper()
             world.step(1)
             i += 1
-        self._reads_since_advance = 0
+        self._read_since_advance = set()
 
     def _servo_drift(self) -> float | None:
         """Bound [m] on how far the tool can still move while the servos settle on the
@@ -186,8 +205,11 @@ class SimRobot:
         angles = tuple(o * open_angle for o in self.gripper.opening.tolist())
         self.world._place(x, y, z, float(q[0] + q[1]), angles)
 
-    def _poll(self) -> None:
-        self._reads_since_advance += 1
-        if self._reads_since_advance > 1:
+    def _poll(self, device: str) -> None:
+        """A read of ``device``: reading a device again with no time passed in between is
+        polling it, which takes one control period over a real link; reading each device
+        once per control cycle (the executor's arm state and gripper monitor) costs
+        nothing."""
+        if device in self._read_since_advance:
             self.advance(self.arm.period)
-            self._reads_since_advance = 1
+        self._read_since_advance.add(device)

@@ -28,6 +28,27 @@ class StageAbort(Exception):
         self.message = message
 
 
+#: The monitor reason with which a requested stop (``Context.stop_requested``) brakes.
+STOP_REASON = "stop_requested"
+
+
+class StopRequested(Exception):
+    """A stop was requested (``Context.stop_requested``): the motion braked to rest, or
+    never started. The machine retreats, records the attempt as interrupted, and ends."""
+
+
+def stoppable(ctx: Context, monitor: Monitor | None) -> Monitor:
+    """``monitor`` with a stop-request check first: a requested stop brakes the motion
+    (unless the stop itself is being carried out)."""
+
+    def check(info: CycleInfo) -> str | None:
+        if ctx.stop_requested.is_set() and not ctx.stopping:
+            return STOP_REASON
+        return None if monitor is None else monitor(info)
+
+    return check
+
+
 def move_through(
     ctx: Context,
     waypoints: np.ndarray,
@@ -37,7 +58,8 @@ def move_through(
     """Move from where the tool is now through ``waypoints`` ``(K, 3)`` in straight lines.
 
     A monitor's stop reason (a ``FailureReason`` value) becomes a :class:`StageAbort`;
-    faults and e-stops raise the hardware errors.
+    faults and e-stops raise the hardware errors. ``ctx.before_motion`` sees the path first;
+    a requested stop brakes the motion smoothly and raises :class:`StopRequested`.
     """
     start = ctx.tool_point()
     path = np.vstack([start, np.asarray(waypoints, dtype=float).reshape(-1, 3)])
@@ -45,9 +67,15 @@ def move_through(
         trajectory = ctx.planner.plan(path)
     except UnreachableError as exc:
         raise StageAbort(FailureReason.UNREACHABLE, str(exc)) from None
-    result = ctx.executor.execute(trajectory, monitor)
+    if ctx.before_motion is not None:
+        ctx.before_motion(ctx, path)
+    if ctx.stop_requested.is_set() and not ctx.stopping:
+        raise StopRequested("stop requested before the motion")
+    result = ctx.executor.execute(trajectory, stoppable(ctx, monitor))
     if result.completed:
         return result
+    if result.source == "monitor" and result.reason == STOP_REASON:
+        raise StopRequested("stop requested: braked during the motion")
     if result.source == "estop":
         raise EmergencyStop(result.reason or "emergency stop")
     if result.source in ("fault", "hardware_error"):

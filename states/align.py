@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from harvester.perception.pipeline import Target
-from harvester.records import FailureReason
+from harvester.records import FailureReason, Outcome
 from states.actions import StageAbort, move_through
 from states.context import Context
 from states.detect import locate
@@ -27,6 +27,16 @@ def below(ctx: Context, target: Target) -> np.ndarray:
     return np.array([[here[0], here[1], min(here[2], safe)], [entry[0], entry[1], safe], entry])
 
 
+def relocate(ctx: Context, estimate: Target) -> Target:
+    """The same berry in a fresh frame: the detection nearest ``estimate`` within
+    ``harvest.match_radius``; ``target_moved`` when there is none."""
+    radius = ctx.config.harvest.match_radius
+    found = [t for t in locate(ctx) if np.linalg.norm(t.centre - estimate.centre) <= radius]
+    if not found:
+        raise StageAbort(FailureReason.TARGET_MOVED, "the target was not found again")
+    return min(found, key=lambda t: float(np.linalg.norm(t.centre - estimate.centre)))
+
+
 def run(ctx: Context) -> str:
     attempt = ctx.attempt
     assert attempt is not None
@@ -34,16 +44,16 @@ def run(ctx: Context) -> str:
     estimate = attempt.target
     move_through(ctx, below(ctx, estimate))
     for _ in range(h.align_max_iterations):
-        found = [
-            t for t in locate(ctx) if np.linalg.norm(t.centre - estimate.centre) <= h.match_radius
-        ]
-        if not found:
-            raise StageAbort(FailureReason.TARGET_MOVED, "the target was not found again")
-        new = min(found, key=lambda t: float(np.linalg.norm(t.centre - estimate.centre)))
+        new = relocate(ctx, estimate)
         error = float(np.linalg.norm(new.centre - estimate.centre))
         ctx.log.info("align", attempt=attempt.record_id, error_mm=round(error * 1000, 2))
+        attempt.align_errors.append(error)
         estimate = new
         if error <= h.align_tolerance:
+            ctx.store.record_stage(
+                attempt.record_id, "align", Outcome.SUCCESS, 0,
+                {"corrections_mm": [round(e * 1000, 2) for e in attempt.align_errors]},
+            )
             attempt.target = estimate
             attempt.plan = ctx.policy.plan(estimate, ctx.config.separation, ctx.tool_point())
             ctx.store.set_plan(attempt.record_id, plan_record(attempt.plan))

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -28,6 +30,8 @@ class Attempt:
     started: float
     plan: SeparationPlan | None = None
     stages: dict[str, Outcome] = field(default_factory=dict)
+    #: The correction of each closed-loop alignment step [m] (the last one within tolerance).
+    align_errors: list[float] = field(default_factory=list)
 
 
 @dataclass
@@ -65,6 +69,17 @@ class Context:
     history: list[str] = field(default_factory=list)
     results: list[AttemptSummary] = field(default_factory=list)
     candidates: list[Target] = field(default_factory=list)
+    #: Set (from any thread: a signal, the control socket, the debug mode) to stop the run:
+    #: the current motion brakes smoothly, the arm retreats, the attempt is recorded as
+    #: interrupted (state ``interrupted``), and the run ends.
+    stop_requested: threading.Event = field(default_factory=threading.Event)
+    #: True while that stop is carried out: its own retreat is not stopped again.
+    stopping: bool = False
+    #: Called before every motion with the context and the planned Cartesian path
+    #: ``(K, 3)`` (the tool's start point first): the debug mode shows it and waits for a
+    #: go, the daemon holds there while paused. It may raise ``StageAbort`` or
+    #: ``StopRequested`` (``states.actions``); the motion then does not start.
+    before_motion: Callable[[Context, np.ndarray], None] | None = None
 
     @classmethod
     def create(

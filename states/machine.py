@@ -8,6 +8,8 @@ module (``states/<stage>.py``); it returns the name of the trigger to fire, rais
     idle -> detect -> align -> separate(bottom_push -> upward_zigzag [-> drag]) -> cut
          -> retreat -> detect ...  (no target left: done)
     abort (from align, separate, cut, retreat) -> detect;  any -> fault -> reset -> idle
+    a requested stop (``Context.stop_requested``, from any running state) -> interrupted
+         -> done
 """
 
 from __future__ import annotations
@@ -19,8 +21,8 @@ from transitions.extensions.nesting import NestedState
 
 from harvester.hardware import HardwareError
 from harvester.records import FailureReason
-from states import abort, align, cut, detect, fault, idle, retreat, separate
-from states.actions import StageAbort
+from states import abort, align, cut, detect, fault, idle, interrupted, retreat, separate
+from states.actions import StageAbort, StopRequested
 from states.context import Context
 
 
@@ -46,9 +48,11 @@ STATES: list = [
     "abort",
     "fault",
     "done",
+    "interrupted",
 ]
 
 _ATTEMPT = ["align", "separate", "cut", "retreat"]
+_RUNNING = ["idle", "detect", *_ATTEMPT, "abort"]
 
 TRANSITIONS: list[dict] = [
     {"trigger": "start", "source": "idle", "dest": "detect"},
@@ -65,6 +69,8 @@ TRANSITIONS: list[dict] = [
     {"trigger": "recovered", "source": "abort", "dest": "detect"},
     {"trigger": "fault", "source": "*", "dest": "fault"},
     {"trigger": "reset", "source": "fault", "dest": "idle"},
+    {"trigger": "interrupt", "source": _RUNNING, "dest": "interrupted"},
+    {"trigger": "stopped", "source": "interrupted", "dest": "done"},
 ]
 
 #: The work of each (leaf) state.
@@ -79,10 +85,14 @@ STAGES: dict[str, Callable[[Context], str | None]] = {
     "retreat": retreat.run,
     "abort": abort.run,
     "fault": fault.run,
+    "interrupted": interrupted.run,
 }
 
 #: States that end a run (``fault`` until an explicit reset).
 TERMINAL = ("done", "fault")
+
+#: The leaf states a requested stop leaves for ``interrupted``.
+_RUNNING_LEAVES = tuple(s for s in STAGES if s.split(".")[0] in _RUNNING)
 
 
 class _Model:
@@ -125,13 +135,22 @@ class HarvestMachine:
         """Do the current state's work and fire the trigger it names; the new state."""
         state = self.state
         self.ctx.history.append(state)
-        if self.on_enter is not None:
-            self.on_enter(state, self.ctx)
         work = STAGES.get(state)
-        if work is None:
-            return state
         try:
+            if self.on_enter is not None:
+                self.on_enter(state, self.ctx)
+            if work is None:
+                return state
+            if self._stop_now(state):
+                raise StopRequested("stop requested before the state's work")
             trigger = work(self.ctx)
+        except StopRequested as exc:
+            self.ctx.log.info("stop_taken", state=state, detail=str(exc))
+            trigger = (
+                "interrupt"
+                if state in _RUNNING_LEAVES
+                else ("stopped" if state == "interrupted" else None)
+            )
         except StageAbort as exc:
             stage = separate.STAGE_OF.get(state, "before")
             self.ctx.failure = (exc.reason, stage, exc.message)
@@ -145,6 +164,10 @@ class HarvestMachine:
             return self.state
         self.model.trigger(trigger)
         return self.state
+
+    def _stop_now(self, state: str) -> bool:
+        ctx = self.ctx
+        return ctx.stop_requested.is_set() and not ctx.stopping and state in _RUNNING_LEAVES
 
     def run(self, max_steps: int = 10_000) -> str:
         """Step until ``done`` or ``fault``; the final state."""

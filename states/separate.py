@@ -21,6 +21,7 @@ from states.actions import (
     off_centre,
     wait_for,
 )
+from states.align import relocate
 from states.context import Context
 
 #: A sensor condition must hold this long before it stops a motion (one noisy sample
@@ -72,8 +73,27 @@ def bottom_push(ctx: Context) -> str:
         ctx.config.harvest.sensor_timeout_s,
     )
     move_through(ctx, plan.stage("bottom"))
-    record(ctx, "bottom", Outcome.SUCCESS, kind=plan.bottom.kind)
+    moved = 0.0
+    if plan.bottom.kind != "none":
+        moved = _realign(ctx)
+    record(ctx, "bottom", Outcome.SUCCESS, kind=plan.bottom.kind, realigned_mm=moved * 1000)
     return "pushed"
+
+
+def _realign(ctx: Context) -> float:
+    """Closed-loop refinement before the central layers (the paper's Norway set-up): a
+    push can move the target with the obstacles on its stem, so locate it again and, if it
+    moved more than the alignment tolerance, plan the central and top stages anew from
+    where it is now. How far it moved [m]."""
+    attempt = ctx.attempt
+    assert attempt is not None and attempt.plan is not None
+    new = relocate(ctx, attempt.target)
+    moved = float(np.linalg.norm(new.centre - attempt.target.centre))
+    ctx.log.info("realign_after_push", attempt=attempt.record_id, moved_mm=round(moved * 1000, 2))
+    if moved > ctx.config.harvest.align_tolerance:
+        attempt.target = new
+        attempt.plan = ctx.policy.plan(new, ctx.config.separation, ctx.tool_point())
+    return moved
 
 
 def upward_zigzag(ctx: Context) -> str:
@@ -88,9 +108,18 @@ def upward_zigzag(ctx: Context) -> str:
 
 
 def drag(ctx: Context) -> str:
+    """The in-hand drag: close the fingers part-way on the berry (to
+    ``separation.drag_opening``), drag it towards the free side and push back. Fingers that
+    stop short of that opening (an obstacle between them) still drag; the cut stage decides
+    whether they close."""
     plan = _plan(ctx)
-    # While dragging, the berry lags on its peduncle against one side of the cup, where the
-    # IR sensors of the far side cannot see it; it is often still there after the push-back.
-    # Closing the fingers centres it: the cut stage checks it is inside once they are closed.
+    opening = ctx.config.separation.drag_opening
+    g = ctx.config.gripper
+    ctx.devices.gripper.close(opening)
+    wait_for(
+        ctx,
+        lambda r: r.finger_opening <= opening + g.closed_tolerance,
+        g.close_time_s * (1.0 - opening) + 0.2,
+    )
     move_through(ctx, plan.stage("top"), gripper_monitor(ctx, lambda r: None))
     return "dragged"  # the top stage succeeds with the cut (fingers closed, nothing caught)

@@ -118,8 +118,8 @@ class FakeGripper:
         self.world.held = None
         self.cutter = CutterState.IDLE
 
-    def close(self) -> None:
-        self.opening = 0.3 if self.block_fingers else 0.0
+    def close(self, opening: float = 0.0) -> None:
+        self.opening = max(opening, 0.3 if self.block_fingers else 0.0)
 
     def cut(self) -> None:
         s = self._inside()

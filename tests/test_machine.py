@@ -45,7 +45,7 @@ def test_two_isolated_berries_are_picked_in_order(tmp_path):
     assert m.ctx.results[0].target_centre[2] < m.ctx.results[1].target_centre[2]
     recs = store.attempts()
     assert [a.outcome for a in recs] == [Outcome.SUCCESS, Outcome.SUCCESS]
-    assert set(recs[0].stages) == {"bottom", "central", "top", "whole"}
+    assert set(recs[0].stages) == {"align", "bottom", "central", "top", "whole"}
     assert recs[0].plan["bottom"]["kind"] == "none"
     assert all(s.picked for s in r.world.spheres)
 

@@ -310,19 +310,25 @@ def test_plan_separation_waypoints_fig11a():
         plan.waypoints,
         [
             [cx, cy, 0.30 - 0.08 - 0.02],  # below the entry point, under layer 4
-            [cx, cy, 0.30 - 0.02],  # push height: z0 - push_depth * h
+            [cx, cy, 0.30 - 0.004],  # push height: z0 - push_depth * h
             [cx, cy, 0.30],  # layer 3 bottom
             [cx, cy, 0.32],  # layer 3 top
             [cx, cy, 0.34],  # layer 2 top = target top
-            [cx, cy, 0.37],  # swallow: the fingertips rise swallow_rise above the target
-            [cx + dx, cy + dy, 0.38],  # drag, rising dz
-            [cx, cy, 0.39],  # push back, rising dz again
+            [cx, cy, 0.35],  # swallow: 2 dz below the cutting height z1 + swallow_rise
+            [cx + dx, cy + dy, 0.355],  # drag, rising dz
+            [cx, cy, 0.36],  # push back, rising dz again, to the cutting height
         ],
         atol=1e-12,
     )
     assert plan.stages == ("bottom",) * 2 + ("central",) * 4 + ("top",) * 2
     assert plan.labels[-2:] == ("drag", "push back")
     assert plan.stage("top").shape == (2, 3)
+    # without a drag the fingers close where they swallowed, at the same cutting height
+    straight = plan_separation(np.zeros((4, 3, 3), dtype=bool), lo, hi, P)
+    assert straight.waypoints[-1][2] == pytest.approx(0.34 + P.swallow_rise)
+    # a cutting height below 2 dz: the drag starts at the top of layer 2 and ends higher
+    low = plan_separation(occupancy, lo, hi, SeparationParams(swallow_rise=0.005, dz=0.01))
+    close(low.waypoints[-3:, 2], [0.34, 0.35, 0.36], atol=1e-12)
 
 
 def test_plan_separation_bottom_and_central_zigzag():
@@ -334,7 +340,7 @@ def test_plan_separation_bottom_and_central_zigzag():
     c = np.array([0.015, 0.415])
     bottom = plan.stage("bottom")
     close(bottom[:, :2], c + np.array([[0, -0.05], [0, -0.05], [0, 0.05], [0, 0]]))
-    close(bottom[:, 2], [0.20, 0.28, 0.28, 0.28])
+    close(bottom[:, 2], [0.20, 0.296, 0.296, 0.296])
     central = plan.stage("central")
     # layer 3 across the free run {R_F, R_C, R_R}: D_u = (0, -a_u); layer 2 along R_C.
     expected = [
@@ -345,7 +351,7 @@ def test_plan_separation_bottom_and_central_zigzag():
         [0.005, 0, 0.32 + 0.02 / 3],
         [-0.005, 0, 0.32 + 0.04 / 3],
         [0, 0, 0.34],
-        [0, 0, 0.34 + 0.03],  # swallow
+        [0, 0, 0.34 + 0.02],  # swallow
     ]
     close(central - np.array([*c, 0.0]), expected, atol=1e-12)
     assert plan.top is None and plan.stage("top").shape == (0, 3)

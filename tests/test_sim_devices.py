@@ -106,6 +106,20 @@ def test_polling_reads_let_time_pass(robot: SimRobot) -> None:
     assert robot.time - t0 == pytest.approx(robot.config.gripper.close_time_s, abs=0.02)
 
 
+def test_one_read_of_each_device_per_control_cycle_costs_nothing(robot: SimRobot) -> None:
+    """A monitored motion (setpoint, arm state, gripper reading per cycle) runs at the
+    control rate; only reading a device again without time passing (polling) costs time."""
+    q = robot.arm.q_cmd.copy()
+    t0 = robot.time
+    for _ in range(10):
+        robot.arm.send_setpoint(q, np.zeros(3), np.zeros(3))
+        robot.arm.read_state()
+        robot.gripper.read()
+    assert robot.time - t0 == pytest.approx(10 * robot.arm.period)
+    robot.gripper.read()  # the gripper again, nothing in between: one period of polling
+    assert robot.time - t0 == pytest.approx(11 * robot.arm.period)
+
+
 def test_swallow_close_cut_keeps_the_berry_in_the_cup(robot: SimRobot) -> None:
     bid = _lone_ripe(robot.world)
     c = robot.world.berry_position(bid)
@@ -254,7 +268,7 @@ def _advance_reference(r: SimRobot, dt: float) -> None:
             r.arm.fk(q), float(q[0] + q[1]), r.gripper.opening * r.params.gripper.open_angle
         )
         r.world.step(1)
-    r._reads_since_advance = 0
+    r._read_since_advance = set()
 
 
 def test_advance_equals_the_per_step_reference(monkeypatch) -> None:

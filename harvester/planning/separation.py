@@ -382,9 +382,10 @@ def plan_separation(
     * central: rise on the axis to ``z0``; in layer 3 (``[z0, z0 + h/2]``) and then layer 2
       (``[z0 + h/2, z1]``) visit ``n_up`` evenly spaced heights alternately at ``+D_u`` and
       ``-D_u`` and end on the axis at the layer's top (straight up for kind ``"none"``);
-      then rise ``swallow_rise`` more on the axis so the berry lies inside the cup;
+      then rise on the axis so the berry lies inside the cup, to the cutting height
+      ``z1 + swallow_rise`` (with a drag: ``2 dz`` below it);
     * top (only with a drag): drag to ``D_drag`` rising ``dz``, push back to the axis rising
-      ``dz`` again.
+      ``dz`` again, ending at the cutting height ``z1 + max(swallow_rise, 2 dz)``.
     """
     lo = np.asarray(lo, dtype=float).reshape(3)
     hi = np.asarray(hi, dtype=float).reshape(3)
@@ -442,13 +443,19 @@ def plan_separation(
         for k, off in enumerate(push.offsets, start=1):
             add("central", f"{name} zig-zag {k}", off, z_lo + k * (z_hi - z_lo) / (n + 1))
         add("central", f"{name} top", np.zeros(2), z_hi)
-    z_swallow = z1 + params.swallow_rise
-    if params.swallow_rise > 0:
+    # The fingers close with the open fingertips ``swallow_rise`` above the target's top.
+    # A drag rises ``dz`` twice on its way there (the paper's "upward" drag and push-back
+    # end at the cutting position), so with a drag the central stage stops ``2 dz`` lower;
+    # it never ends below the top of layer 2.
+    climb = 2.0 * params.dz if top is not None else 0.0
+    z_cut = z1 + max(params.swallow_rise, climb)
+    z_swallow = z_cut - climb
+    if z_swallow > z1:
         add("central", "swallow", np.zeros(2), z_swallow)
 
     if top is not None:
         add("top", "drag", top.direction, z_swallow + params.dz)
-        add("top", "push back", np.zeros(2), z_swallow + 2.0 * params.dz)
+        add("top", "push back", np.zeros(2), z_cut)
 
     return SeparationPlan(
         waypoints=_frozen(np.array(points)),

@@ -1,0 +1,89 @@
+"""``harvester evaluate``: the paper's comparison in simulation."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+
+from harvester.cli import main
+from harvester.config import Config
+from harvester.evaluation.harvest import (
+    AttemptResult,
+    aggregate,
+    format_comparison,
+    run_evaluation,
+    to_json,
+)
+
+
+def _attempt(success: bool, obstacles: dict[str, int], stage_success: dict[str, bool],
+             t: float, reason: str | None = None, stage: str | None = None,
+             damaged: int = 0) -> AttemptResult:
+    return AttemptResult(seed=1, policy="paper", success=success, failure_reason=reason,
+                         failure_stage=stage, obstacles=obstacles, stage_success=stage_success,
+                         manipulation_time_s=t, damaged=damaged)
+
+
+def test_aggregate_follows_the_papers_counting() -> None:
+    ok = {"bottom": True, "central": True, "top": True}
+    attempts = [
+        _attempt(True, {"bottom": 2, "central": 0, "top": 1}, ok, 10.0),
+        _attempt(True, {"bottom": 0, "central": 0, "top": 0}, ok, 6.0, damaged=1),
+        _attempt(False, {"bottom": 1, "central": 3, "top": 2},
+                 {"bottom": True, "central": False}, 5.0, "obstacle_captured", "central"),
+        _attempt(False, {"bottom": 0, "central": 1, "top": 4},
+                 {"bottom": True, "central": True, "top": False}, 9.0,
+                 "fingers_not_closed", "top", damaged=2),
+    ]
+    f = aggregate(attempts)
+    assert (f["attempts"], f["successes"], f["success_rate"]) == (4, 2, 0.5)
+    # a stage counts only the attempts with obstacles in it
+    assert f["stages"]["bottom"] == {"attempts": 2, "successes": 2, "success_rate": 1.0}
+    assert f["stages"]["central"] == {"attempts": 2, "successes": 1, "success_rate": 0.5}
+    assert f["stages"]["top"] == {"attempts": 3, "successes": 1, "success_rate": 1 / 3}
+    assert f["mean_obstacles"]["success"] == {"bottom": 1.0, "central": 0.0, "top": 0.5,
+                                              "whole": 1.5}
+    assert f["mean_obstacles"]["failure"] == {"bottom": 0.5, "central": 2.0, "top": 3.0,
+                                              "whole": 5.5}
+    assert f["mean_manipulation_time_s"] == {"success": 8.0, "failure": 7.0}
+    assert f["failure_reasons"] == {"central": {"obstacle_captured": 1},
+                                    "top": {"fingers_not_closed": 1}}
+    assert f["damaged_per_attempt"] == 0.75
+    text = format_comparison("murano", [1, 2], {"paper": f, "none": f})
+    assert "simulation results" in text and "45.6 %" in text and "22.2 %" in text
+    assert "| whole-process success | 50.0 % (2/4) | 45.6 % | 50.0 % (2/4) | 22.2 % |" in text
+
+
+@pytest.mark.slow
+def test_evaluate_on_a_few_scenes_matches_the_records(tmp_path, capsys) -> None:
+    config = Config()
+    config = dataclasses.replace(
+        config, harvest=dataclasses.replace(config.harvest, max_attempts=2)
+    )
+    attempts = run_evaluation("malling_centenary", [1, 2], ["paper", "none"], config, workers=2)
+    for policy, rows in attempts.items():
+        assert {a.seed for a in rows} <= {1, 2} and all(a.policy == policy for a in rows)
+        assert 1 <= len(rows) <= 4
+        f = aggregate(rows)
+        assert f["successes"] == sum(a.success for a in rows)
+        for stage in ("bottom", "central", "top"):
+            with_obs = [a for a in rows if a.obstacles[stage] > 0]
+            assert f["stages"][stage]["attempts"] == len(with_obs)
+        failed = [a for a in rows if not a.success]
+        assert sum(sum(r.values()) for r in f["failure_reasons"].values()) == len(failed)
+    data = to_json("malling_centenary", [1, 2], config, attempts)
+    assert data["seeds"] == [1, 2] and "max_attempts = 2" in data["config"]
+    json.dumps(data)  # serialisable as written by --out
+    # the command prints the same comparison and writes the same figures
+    (tmp_path / "c.toml").write_text("[harvest]\nmax_attempts = 2\n")
+    rc = main(["evaluate", "--config", str(tmp_path / "c.toml"), "--cultivar",
+               "malling_centenary", "--scenes", "2", "--workers", "2", "--out",
+               str(tmp_path / "out")])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    saved = json.loads((tmp_path / "out" / "results.json").read_text())
+    for policy in ("paper", "none"):
+        assert saved["figures"][policy] == json.loads(json.dumps(aggregate(attempts[policy])))
+    assert "whole-process success" in printed and "simulation results" in printed
