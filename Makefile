@@ -32,7 +32,7 @@ test-quick: $(STAMP)
 	$(BIN)/python -m pytest -m 'not slow' -q
 
 bench: $(STAMP)
-	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
+	$(BIN)/python benchmarks/run_all.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

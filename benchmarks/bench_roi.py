@@ -5,7 +5,8 @@
 The cloud is one point per pixel of a synthetic D435-like frame (a berry cluster in front
 of the table, de-projected with the default intrinsics). Both methods run pinned to one
 core in the same process, on the same cloud and target box. Goal (issue "Foundation"):
-``count_blocks`` under 5 ms and at least 20 times faster than the crops.
+``count_blocks`` under 5 ms and at least 20 times faster than the crops. ``rows()`` gives
+the same figures to ``run_all.py`` (``make bench``).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import argparse
 import os
 
 import numpy as np
+from table import Row
 from timing import median_ms
 
 from harvester.config import CameraConfig
@@ -53,8 +55,6 @@ def synthetic_frame_cloud(seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.nda
     return pts, target - 0.015, target + 0.015
 
 
-
-
 def crops_36(cloud, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """The baseline: one Open3D axis-aligned crop per block."""
     (x0, y0, z0), (x1, y1, z1) = lo, hi
@@ -74,36 +74,62 @@ def crops_36(cloud, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return counts
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeat", type=int, default=50)
-    args = parser.parse_args()
+def measure(repeat: int = 50) -> dict:
+    """Median times (ms) of ``count_blocks`` on float64 and float32 clouds and, when Open3D is
+    installed, of the 36 crops; pinned to one core (this sets the process's CPU affinity)."""
     cpu = min(os.sched_getaffinity(0))
     os.sched_setaffinity(0, {cpu})
-
     pts64, lo, hi = synthetic_frame_cloud()
     pts32 = pts64.astype(np.float32)
     counts = count_blocks(pts64, lo, hi)
-    in_roi = int(counts.sum())
-    t64 = median_ms(lambda: count_blocks(pts64, lo, hi), args.repeat)
-    t32 = median_ms(lambda: count_blocks(pts32, lo, hi), args.repeat)
-
-    print(f"cloud: {len(pts64)} points, {in_roi} in the RoI; pinned to CPU {cpu}")
-    print(f"occupied blocks (layer 4): {sorted(occupied_blocks(occupancy(counts)[3]))}")
-    print()
-    print("| method | median time (ms) | speed-up vs crops |")
-    print("|---|---|---|")
+    out = {
+        "cpu": cpu,
+        "points": len(pts64),
+        "in_roi": int(counts.sum()),
+        "occupied": sorted(occupied_blocks(occupancy(counts)[3])),
+        "t64": median_ms(lambda: count_blocks(pts64, lo, hi), repeat),
+        "t32": median_ms(lambda: count_blocks(pts32, lo, hi), repeat),
+        "t_crop": None,
+        "disagree": None,
+    }
     if o3d is not None:
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts64))
         crop_counts = crops_36(cloud, lo, hi)
         # Open3D's crop is closed on both sides; away from the edges the counts agree.
-        agree = int(np.abs(crop_counts - counts).sum())
-        t_crop = median_ms(lambda: crops_36(cloud, lo, hi), max(5, args.repeat // 10))
+        out["disagree"] = int(np.abs(crop_counts - counts).sum())
+        out["t_crop"] = median_ms(lambda: crops_36(cloud, lo, hi), max(5, repeat // 10))
+    return out
+
+
+def rows(quick: bool = False) -> list[Row]:
+    m = measure(10 if quick else 50)
+    label = "36 Open3D box crops" if m["t_crop"] is not None else "open3d missing"
+    return [
+        Row("RoI counting", f"count_blocks, {name} cloud ({m['points']} points)", m[key], "ms",
+            m["t_crop"], label, "< 5 ms, >= 20x faster than the crops")
+        for name, key in (("float64", "t64"), ("float32", "t32"))
+    ]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeat", type=int, default=50)
+    args = parser.parse_args()
+    m = measure(args.repeat)
+    t64, t32, t_crop = m["t64"], m["t32"], m["t_crop"]
+
+    print(f"cloud: {m['points']} points, {m['in_roi']} in the RoI; pinned to CPU {m['cpu']}")
+    print(f"occupied blocks (layer 4): {m['occupied']}")
+    print()
+    print("| method | median time (ms) | speed-up vs crops |")
+    print("|---|---|---|")
+    if t_crop is not None:
         print(f"| 36 Open3D box crops (baseline) | {t_crop:.2f} | 1.0x |")
         print(f"| count_blocks, float64 cloud | {t64:.2f} | {t_crop / t64:.0f}x |")
         print(f"| count_blocks, float32 cloud | {t32:.2f} | {t_crop / t32:.0f}x |")
         print()
-        print(f"points counted differently by the crops (closed bins at block faces): {agree}")
+        print(f"points counted differently by the crops (closed bins at block faces): "
+              f"{m['disagree']}")
     else:
         print(f"| count_blocks, float64 cloud | {t64:.2f} | open3d missing |")
         print(f"| count_blocks, float32 cloud | {t32:.2f} | open3d missing |")

@@ -13,7 +13,8 @@ baseline measured in the same run, so a loaded machine shows in both:
   close, cut, open, withdraw), against the time the same run spent inside ``mj_step``
   (the raw physics, nothing else).
 
-Medians over ``repeats`` runs (default 3); the spread is printed as min-max.
+Medians over ``repeats`` runs (default 3); the spread is printed as min-max. ``rows()``
+gives the medians beside their baselines to ``run_all.py`` (``make bench``).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from __future__ import annotations
 import gc
 import math
 import resource
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -30,6 +32,8 @@ import numpy as np
 import open3d as o3d
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from table import Row
 
 from sim_drivers.robot import SimRobot
 from sim_drivers.scene import generate_scene
@@ -44,7 +48,9 @@ def _spread(xs: list[float], scale: float = 1.0, unit: str = "") -> str:
             f"[{scale * min(xs):.1f}-{scale * max(xs):.1f}]")
 
 
-def bench_camera(robot: SimRobot, n: int = 10) -> None:
+def bench_camera(robot: SimRobot, n: int = 10) -> dict:
+    """Seconds per frame: ``fast`` (render), ``ref`` (reference algorithm), ``bare``
+    (full-resolution cast_rays); and the scene's triangle count."""
     cam = robot.camera
     cam.capture()
     fast, ref = [], []
@@ -67,10 +73,15 @@ def bench_camera(robot: SimRobot, n: int = 10) -> None:
         t = time.perf_counter()
         scene.cast_rays(rays)
         bare.append(time.perf_counter() - t)
-    print(f"camera 1280x720 frame: {_spread(fast, 1e3, ' ms')} (goal < 100 ms); "
-          f"baselines: reference algorithm {_spread(ref, 1e3, ' ms')}, bare "
-          f"full-resolution cast_rays {_spread(bare, 1e3, ' ms')}; "
-          f"{len(cam._dyn_tris) + len(cam._static_tris)} triangles")
+    return {"fast": fast, "ref": ref, "bare": bare,
+            "triangles": len(cam._dyn_tris) + len(cam._static_tris)}
+
+
+def print_camera(c: dict) -> None:
+    print(f"camera 1280x720 frame: {_spread(c['fast'], 1e3, ' ms')} (goal < 100 ms); "
+          f"baselines: reference algorithm {_spread(c['ref'], 1e3, ' ms')}, bare "
+          f"full-resolution cast_rays {_spread(c['bare'], 1e3, ' ms')}; "
+          f"{c['triangles']} triangles")
 
 
 def _thirty_object_scene():
@@ -157,7 +168,9 @@ def _move_line(robot: SimRobot, p0: np.ndarray, p1: np.ndarray, speed: float) ->
         prev = q
 
 
-def bench_physics(repeats: int, seconds: float = 4.0) -> None:
+def bench_physics(repeats: int, seconds: float = 4.0) -> dict:
+    """Real-time factors per repeat: ``idle`` and ``work`` (harvest motion) with everything,
+    ``*_raw`` counting only the time in ``mj_step``; and the scene's description."""
     scene = _thirty_object_scene()
     idle, idle_raw, work, work_raw, hits = [], [], [], [], 0
     for _ in range(repeats):
@@ -179,27 +192,73 @@ def bench_physics(repeats: int, seconds: float = 4.0) -> None:
         work_raw.append((robot.time - t0) / clock.seconds)
         hits = len(robot.truth.hits())
     m = robot.world.model
-    print(f"physics, {scene.object_count} objects ({len(scene.berries)} berries/flowers, "
-          f"{len(scene.leaves)} leaves), nv={m.nv}, real-time factor (goal >= 5x) with "
+    return {"idle": idle, "idle_raw": idle_raw, "work": work, "work_raw": work_raw,
+            "hits": hits, "seconds": seconds, "motion_s": robot.time - t0,
+            "objects": scene.object_count, "berries": len(scene.berries),
+            "leaves": len(scene.leaves), "nv": m.nv}
+
+
+def print_physics(p: dict) -> None:
+    print(f"physics, {p['objects']} objects ({p['berries']} berries/flowers, "
+          f"{p['leaves']} leaves), nv={p['nv']}, real-time factor (goal >= 5x) with "
           f"servos, gripper and contact logging:")
-    print(f"  idle {seconds:.0f} s: {_spread(idle, unit='x')}; baseline time in mj_step "
-          f"{_spread(idle_raw, unit='x')}")
-    print(f"  harvest motion ({robot.time - t0:.1f} s, gripper contacts on {hits} berries): "
-          f"{_spread(work, unit='x')}; baseline time in mj_step {_spread(work_raw, unit='x')}")
+    print(f"  idle {p['seconds']:.0f} s: {_spread(p['idle'], unit='x')}; baseline time in "
+          f"mj_step {_spread(p['idle_raw'], unit='x')}")
+    print(f"  harvest motion ({p['motion_s']:.1f} s, gripper contacts on {p['hits']} berries): "
+          f"{_spread(p['work'], unit='x')}; baseline time in mj_step "
+          f"{_spread(p['work_raw'], unit='x')}")
+
+
+def measure(repeats: int = 3, echo: bool = False) -> dict:
+    """Build time, camera and physics figures, and peak RSS (MiB) after imports, after the
+    camera benchmark and at the end (``echo``: print each part as it is measured)."""
+    out: dict = {"rss_imports": _rss_mib()}
+    t = time.perf_counter()
+    robot = SimRobot.from_seed(0, "murano")
+    out["build_s"] = time.perf_counter() - t
+    out["build_objects"] = robot.world.scene.object_count
+    if echo:
+        print(f"build (scene, model, settle, camera meshes and bench frame): "
+              f"{out['build_s']:.2f} s, {out['build_objects']} objects")
+    out["camera"] = bench_camera(robot, n=10 * repeats)
+    out["rss_camera"] = _rss_mib()
+    if echo:
+        print_camera(out["camera"])
+        print(f"memory after the camera benchmark: peak RSS {out['rss_camera']:.0f} MiB")
+    del robot
+    out["physics"] = bench_physics(repeats)
+    out["rss_end"] = _rss_mib()
+    if echo:
+        print_physics(out["physics"])
+        print(f"memory: peak RSS {out['rss_end']:.0f} MiB (after imports "
+              f"{out['rss_imports']:.0f} MiB)")
+    return out
+
+
+def rows(quick: bool = False) -> list[Row]:
+    m = measure(1 if quick else 3)
+    c, p = m["camera"], m["physics"]
+    med = statistics.median
+    cam = "simulator, camera"
+    phys = f"simulator, physics ({p['objects']} objects)"
+    raw = "time inside mj_step only"
+    return [
+        Row(cam, "1280x720 RGB-D frame (render)", 1e3 * med(c["fast"]), "ms",
+            1e3 * med(c["ref"]), "reference renderer", "< 100 ms"),
+        Row(cam, "1280x720 RGB-D frame (render)", 1e3 * med(c["fast"]), "ms",
+            1e3 * med(c["bare"]), "bare full-resolution cast_rays", "< 100 ms"),
+        Row(phys, f"real-time factor, idle {p['seconds']:.0f} s", med(p["idle"]), "x",
+            med(p["idle_raw"]), raw, ">= 5x", better="higher"),
+        Row(phys, f"real-time factor, harvest motion {p['motion_s']:.1f} s", med(p["work"]),
+            "x", med(p["work_raw"]), raw, ">= 5x", better="higher"),
+        Row("simulator, memory", "peak RSS of the benchmark process", m["rss_end"], "MiB",
+            m["rss_imports"], "after imports", better=""),
+    ]
 
 
 def main() -> None:
     repeats = int(sys.argv[1]) if len(sys.argv) > 1 else 3
-    base = _rss_mib()
-    t = time.perf_counter()
-    robot = SimRobot.from_seed(0, "murano")
-    print(f"build (scene, model, settle, camera meshes and bench frame): "
-          f"{time.perf_counter() - t:.2f} s, {robot.world.scene.object_count} objects")
-    bench_camera(robot, n=10 * repeats)
-    print(f"memory after the camera benchmark: peak RSS {_rss_mib():.0f} MiB")
-    del robot
-    bench_physics(repeats)
-    print(f"memory: peak RSS {_rss_mib():.0f} MiB (after imports {base:.0f} MiB)")
+    measure(repeats, echo=True)
 
 
 if __name__ == "__main__":

@@ -9,6 +9,8 @@ waypoint polyline, the worst waypoint miss and the peak limit usage (sampled at 
 
 Baseline: joint-space ruckig, rest-to-rest at every waypoint, with the same joint limits
 (the Cartesian limits cannot be imposed in joint space; its Cartesian usage is reported).
+``rows()`` gives the planning time, duration and path deviation of each planner beside the
+baseline's to ``run_all.py`` (``make bench``).
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import ruckig
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from table import Row
 from timing import median_ms
 
 from harvester.config import ArmConfig, MotionConfig
@@ -162,8 +165,6 @@ def evaluate_baseline(
 # --------------------------------------------------------------------------------------
 
 
-
-
 def corners_only(path: np.ndarray) -> np.ndarray:
     """``path`` without the waypoints that lie on a straight line between their neighbours."""
     keep = [0]
@@ -176,10 +177,11 @@ def corners_only(path: np.ndarray) -> np.ndarray:
     return path[keep]
 
 
-def bench_ours(path: np.ndarray, kin: ScaraKinematics, motion: MotionConfig, tol: float):
+def bench_ours(path: np.ndarray, kin: ScaraKinematics, motion: MotionConfig, tol: float,
+               repeats: int = REPEATS):
     planner = TrajectoryPlanner(kin, MotionLimits.from_config(motion), blend_tolerance=tol,
                                 limit_margin=motion.limit_margin)
-    ms = median_ms(lambda: planner.plan(path), REPEATS)
+    ms = median_ms(lambda: planner.plan(path), repeats)
     traj = planner.plan(path)
     chk = traj.check(1000.0)
     joint = max(
@@ -191,7 +193,14 @@ def bench_ours(path: np.ndarray, kin: ScaraKinematics, motion: MotionConfig, tol
             chk.cartesian_velocity_usage)
 
 
-def main() -> None:
+OURS = (("ours, stop at corners", 0.0), ("ours, blend 1 mm", 0.001))
+BASELINE = "baseline: joint-space ruckig, rest-to-rest"
+
+
+def measure(repeats: int = REPEATS) -> list[tuple]:
+    """Per path and planner: (path label, planner, planning time [ms], duration [s], worst
+    path deviation [m], worst waypoint miss [m], peak joint limit usage, peak tool speed /
+    limit)."""
     kin = ScaraKinematics.from_config(ArmConfig())
     motion = MotionConfig()
     limits = MotionLimits.from_config(motion)
@@ -200,13 +209,38 @@ def main() -> None:
     rows = []
     for name, path in paths:
         label = f"{name} ({len(path)} wp)"
-        rows.append((label, "ours, stop at corners", *bench_ours(path, kin, motion, 0.0)))
-        rows.append((label, "ours, blend 1 mm", *bench_ours(path, kin, motion, 0.001)))
-        ms = median_ms(lambda path=path: plan_baseline(path, kin, limits), REPEATS)
+        for planner, tol in OURS:
+            rows.append((label, planner, *bench_ours(path, kin, motion, tol, repeats)))
+        ms = median_ms(lambda path=path: plan_baseline(path, kin, limits), repeats)
         base = evaluate_baseline(plan_baseline(path, kin, limits), path, kin, limits)
-        rows.append((label, "baseline: joint-space ruckig, rest-to-rest", ms, base["duration"],
+        rows.append((label, BASELINE, ms, base["duration"],
                      base["deviation"], base["waypoint"], base["joint"], base["cart_v"]))
+    return rows
 
+
+def rows(quick: bool = False) -> list[Row]:
+    measured = measure(10 if quick else REPEATS)
+    base = {label: r for label, planner, *r in measured if planner == BASELINE}
+    out = []
+    for label, planner, ms, dur, dev, *_ in measured:
+        if planner == BASELINE:
+            continue
+        b_ms, b_dur, b_dev, *_ = base[label]
+        name = f"trajectory, {label}"
+        how = planner.removeprefix("ours, ")
+        base_label = BASELINE.removeprefix("baseline: ")
+        out += [
+            Row(name, f"planning time ({how})", ms, "ms", b_ms, base_label),
+            Row(name, f"trajectory duration ({how})", dur, "s", b_dur, base_label),
+            # in micrometres, as printed by main(): below that it is rounding noise
+            Row(name, f"worst path deviation ({how})", round(1e3 * dev, 3), "mm",
+                round(1e3 * b_dev, 3), base_label),
+        ]
+    return out
+
+
+def main() -> None:
+    rows = measure()
     print(f"Target {TARGET.tolist()} m (arm frame), default ArmConfig/MotionConfig limits, "
           f"median of {REPEATS} plans, checks sampled at 1 kHz.\n")
     print("| path | planner | planning time [ms] | duration [s] | worst path deviation [mm] "

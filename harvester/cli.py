@@ -200,6 +200,7 @@ def _evaluate(args: argparse.Namespace, config: Config) -> int:
     from harvester.evaluation.harvest import (
         aggregate,
         default_workers,
+        draw_comparison,
         format_comparison,
         run_evaluation,
         to_json,
@@ -228,7 +229,8 @@ def _evaluate(args: argparse.Namespace, config: Config) -> int:
         out.mkdir(parents=True, exist_ok=True)
         path = out / "results.json"
         path.write_text(json.dumps(to_json(args.cultivar, seeds, config, attempts), indent=1))
-        print(f"results: {path}", file=sys.stderr)
+        chart = draw_comparison(args.cultivar, figures, out / "comparison.png")
+        print(f"results: {path}, chart: {chart}", file=sys.stderr)
     return 0
 
 
@@ -348,7 +350,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="policy to run (repeatable; default: paper and none)",
     )
     p_eval.add_argument("--workers", type=int, default=None, help="parallel processes")
-    p_eval.add_argument("--out", metavar="DIR", help="write results.json there")
+    p_eval.add_argument(
+        "--out", metavar="DIR", help="write results.json and comparison.png (like Fig. 12) there"
+    )
     p_eval.set_defaults(func=_evaluate)
 
     p_diagram = sub.add_parser(

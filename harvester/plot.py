@@ -81,14 +81,12 @@ def draw(
     """Draw the picture to a PNG: the target ``box`` ``(lo, hi)``, its occupied blocks,
     the gripper path (``start``, if given, then the ``waypoints``), and optionally a second
     path (the debug mode's pending motion)."""
-    import matplotlib
+    from harvester.charts import png_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+    with png_figure(path, (11, 5.2)) as fig:  # selects the headless backend
+        import matplotlib.pyplot as plt
+        from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
-    fig = plt.figure(figsize=(11, 5.2), dpi=100)
-    try:
         ax = fig.add_subplot(1, 2, 1, projection="3d")
         top = fig.add_subplot(1, 2, 2)
         mm = 1000.0
@@ -208,12 +206,7 @@ def draw(
         top.grid(True, lw=0.3)
         top.legend(loc="best", fontsize=7)
         fig.suptitle(title)
-        fig.tight_layout()
-        out = Path(path)
-        fig.savefig(out, format="png")
-    finally:
-        plt.close(fig)
-    return out
+    return Path(path)
 
 
 def load_attempt(db: str | Path, attempt_id: int) -> AttemptRecord:

@@ -231,16 +231,13 @@ def format_report(rep: dict[str, Any], title: str = "harvest report") -> str:
 
 def draw_success_rates(rep: dict[str, Any], path: str | Path, title: str | None = None) -> Path:
     """The success rates as a bar chart (PNG), like the paper's Fig. 12."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from harvester.charts import png_figure
 
     stages = (*STAGES, "whole")
     labels = ["bottom layer", "central layers", "top layer", "whole process"]
     rates = [rep["success_rates"][s]["rate"] for s in stages]
-    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=100)
-    try:
+    with png_figure(path, (6.4, 4.0)) as fig:
+        ax = fig.subplots()
         heights = [0.0 if r is None else 100.0 * r for r in rates]
         bars = ax.bar(labels, heights, color=["#6a9f58", "#4f7fb0", "#c0504d", "#7f6084"])
         for bar, stage, r in zip(bars, stages, rates, strict=True):
@@ -257,12 +254,7 @@ def draw_success_rates(rep: dict[str, Any], path: str | Path, title: str | None 
         ax.set_ylabel("success rate (%)")
         ax.set_title(title or f"Success rates ({rep['attempts']} attempts)")
         ax.spines[["top", "right"]].set_visible(False)
-        fig.tight_layout()
-        out = Path(path)
-        fig.savefig(out, format="png")
-    finally:
-        plt.close(fig)
-    return out
+    return Path(path)
 
 
 # --------------------------------------------------------------------------------------

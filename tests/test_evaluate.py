@@ -87,3 +87,4 @@ def test_evaluate_on_a_few_scenes_matches_the_records(tmp_path, capsys) -> None:
     for policy in ("paper", "none"):
         assert saved["figures"][policy] == json.loads(json.dumps(aggregate(attempts[policy])))
     assert "whole-process success" in printed and "simulation results" in printed
+    assert (tmp_path / "out" / "comparison.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -274,3 +274,41 @@ def to_json(cultivar: str, seeds: Sequence[int], config: Config,
 
 def default_workers() -> int:
     return max(1, min(4, os.cpu_count() or 1))
+
+
+def draw_comparison(cultivar: str, figures: dict[str, dict[str, Any]], path: str | Path) -> Path:
+    """Success rates per stage and whole process, policy by policy, beside the paper's
+    field figures where it gives them (hatched), like its Fig. 12 (PNG)."""
+    from harvester.charts import png_figure
+
+    groups = (*STAGES, "whole")
+    labels = ["bottom layer", "central layers", "top layer", "whole process"]
+    paper = PAPER_FIGURES.get(cultivar, {})
+    series: list[tuple[str, list[float | None], bool]] = []
+    for p, f in figures.items():
+        sim = [f["stages"][s]["success_rate"] for s in STAGES] + [f["success_rate"]]
+        series.append((f"{p} (simulation)", sim, False))
+        if p in paper:
+            field = [None if paper[p].get(s) is None else paper[p][s] / 100 for s in groups]
+            series.append((f"{p} (paper, field)", field, True))
+    width = 0.8 / max(1, len(series))
+    colours = ["#c0504d", "#4f7fb0", "#6a9f58", "#7f6084"]
+    with png_figure(path, (7.5, 4.2)) as fig:
+        ax = fig.subplots()
+        for k, (name, values, hatched) in enumerate(series):
+            xs = [i + (k - (len(series) - 1) / 2) * width for i in range(len(groups))]
+            hs = [0.0 if v is None else 100 * v for v in values]
+            colour = colours[(k // 2 if paper else k) % len(colours)]
+            bars = ax.bar(xs, hs, width, label=name, color=colour if not hatched else "white",
+                          edgecolor=colour, hatch="//" if hatched else None)
+            for bar, v in zip(bars, values, strict=True):
+                ax.annotate("n/a" if v is None else f"{100 * v:.0f}",
+                            (bar.get_x() + bar.get_width() / 2, bar.get_height()),
+                            ha="center", va="bottom", fontsize=7)
+        ax.set_xticks(range(len(groups)), labels)
+        ax.set_ylim(0, 110)
+        ax.set_ylabel("success rate (%)")
+        ax.set_title(f"{cultivar}: simulation vs the paper's field tests")
+        ax.legend(fontsize=8, frameon=False)
+        ax.spines[["top", "right"]].set_visible(False)
+    return Path(path)

@@ -1,0 +1,26 @@
+"""The one place that makes and writes PNG figures (matplotlib, headless ``Agg``)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+
+@contextmanager
+def png_figure(path: str | Path, figsize: tuple[float, float], dpi: int = 100) -> Iterator[Any]:
+    """A matplotlib figure that is laid out and written to ``path`` as PNG when the block
+    ends without an error, and closed either way."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure(figsize=figsize, dpi=dpi)
+    try:
+        yield fig
+        fig.tight_layout()
+        fig.savefig(Path(path), format="png")
+    finally:
+        plt.close(fig)
