@@ -94,7 +94,9 @@ def _cell(text: str) -> str:
 
 def _with_unit(v: float | None, unit: str) -> str:
     s = fmt_number(v)
-    return f"{s} {unit}" if unit and v is not None and not math.isnan(v) else s
+    if not unit or v is None or math.isnan(v):
+        return s
+    return f"{s}{unit}" if unit in ("x", "%") else f"{s} {unit}"
 
 
 def render(rows: list[Row]) -> str:

@@ -39,6 +39,7 @@ def test_render_exact_markdown() -> None:
             better="higher"),
         Row("trajectory", "path deviation (stop at corners)", 0.0, "mm", 3.991, "ruckig"),
         Row("sim", "peak RSS", 482.0, "MiB", 127.0, "after imports", better=""),
+        Row("sim", "real-time factor", 3.85, "x", 5.79, "mj_step only", ">= 5x", "higher"),
         Row("roi", "no baseline", 6.19, "ms", None, "open3d missing", "< 5 ms"),
         Row("a|b", "jitter p99", math.nan, "ms", 2.5, "sleep loop"),
         Row.error("sim", "failed: RuntimeError: no 30-object\nscene"),
@@ -51,6 +52,7 @@ def test_render_exact_markdown() -> None:
         "| serial | achieved rate | 250 Hz | 207 Hz (sleep loop) | 1.2x | 250 Hz |\n"
         "| trajectory | path deviation (stop at corners) | 0 mm | 3.99 mm (ruckig) | ∞ |  |\n"
         "| sim | peak RSS | 482 MiB | 127 MiB (after imports) | — |  |\n"
+        "| sim | real-time factor | 3.85x | 5.79x (mj_step only) | 0.66x | >= 5x |\n"
         "| roi | no baseline | 6.19 ms | open3d missing | — | < 5 ms |\n"
         "| a\\|b | jitter p99 | n/a | 2.5 ms (sleep loop) | — |  |\n"
         "| sim | failed: RuntimeError: no 30-object scene | — | — | — |  |\n"
