@@ -156,7 +156,8 @@ class World:
         g = self.params.gripper
         self.finger_angle = np.full(g.finger_count, g.open_angle)
         self.cut_ids: set[int] = set()
-        self.retired: set[int] = set()  # cut berries whose free body was reused
+        # cut berries out of the simulation: delivered, dropped, or their free body reused
+        self.retired: set[int] = set()
         self._geometry = g
         self._pivot_below_tool = g.pivot_below_tool
         self._mocap_pos = self.data.mocap_pos.copy()
@@ -747,23 +748,34 @@ class World:
         return True
 
     def release(self) -> list[int]:
-        """Let every held berry go (the fingers opened); returns their ids."""
+        """Let every held berry go (the fingers opened): it leaves the simulation, delivered
+        to the punnet (or, after an abort, dropped to the ground), and its free body is
+        parked for reuse; returns their ids.
+
+        A held berry moved with its contacts off and may overlap the finger plates; giving
+        it its contacts back inside the opening fingers made MuJoCo's solver diverge (and
+        auto-reset the whole plant), and a dropped berry has no floor to land on."""
         m, d = self.model, self.data
         out = []
         for bid in list(self.held):
             slot = self.loose_of.get(bid)
             del self.held[bid]
+            self._held_collision.pop(bid, None)
             out.append(bid)
             if slot is None:
                 continue
             lb = self.loose_body[slot]
-            geom = int(m.body_geomadr[lb])
-            contype, conaffinity = self._held_collision.pop(bid)
-            m.geom_contype[geom] = contype
-            m.geom_conaffinity[geom] = conaffinity
-            m.body_gravcomp[lb] = 0.0
+            qadr = int(m.jnt_qposadr[m.body_jntadr[lb]])
             vadr = int(m.jnt_dofadr[m.body_jntadr[lb]])
+            d.qpos[qadr : qadr + 3] = (slot * 0.2, 0.0, -5.0)  # its parking place
+            d.qpos[qadr + 3 : qadr + 7] = (1.0, 0.0, 0.0, 0.0)
             d.qvel[vadr : vadr + 6] = 0.0
+            m.body_gravcomp[lb] = 1.0
+            self.loose_of.pop(bid, None)
+            self._slot_berry[slot] = None
+            self.retired.add(bid)
+        if out:
+            mujoco.mj_forward(m, d)
         return out
 
     def _carry_held(self) -> None:

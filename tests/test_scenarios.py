@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -63,10 +64,17 @@ def harvest(
             hook(state, ctx, robot, holder)
 
     db = tmp_path / f"{policy}.db"
-    summary = run_harvest(
-        config or Config(), backend="sim", policy=policy, db=db, options=options,
-        on_enter=on_enter,
-    )
+    warnings: list[str] = []
+    mujoco.set_mju_user_warning(warnings.append)
+    try:
+        summary = run_harvest(
+            config or Config(), backend="sim", policy=policy, db=db, options=options,
+            on_enter=on_enter,
+        )
+    finally:
+        mujoco.set_mju_user_warning(None)
+    # MuJoCo warns, then resets the whole simulation, when it diverges: never in a harvest
+    assert warnings == []
     with AttemptStore(db) as store:
         records = store.attempts()
     return Run(summary, states, records, holder["robot"], holder)

@@ -141,7 +141,7 @@ def test_swallow_close_cut_keeps_the_berry_in_the_cup(robot: SimRobot) -> None:
     assert robot.truth.damaged(target=bid) == []
 
 
-def test_the_closed_cup_carries_the_cut_berry_and_drops_it_when_opened(robot: SimRobot) -> None:
+def test_the_closed_cup_carries_the_cut_berry_and_delivers_it_when_opened(robot: SimRobot) -> None:
     bid = _lone_ripe(robot.world)
     c = robot.world.berry_position(bid)
     _swallow(robot, c)
@@ -158,13 +158,13 @@ def test_the_closed_cup_carries_the_cut_berry_and_drops_it_when_opened(robot: Si
     assert np.all(np.isfinite(robot.world.data.qpos))
     robot.gripper.open()
     robot.advance(0.5)
-    assert bid not in robot.world.held  # released: a free body again, colliding
+    # released: delivered, out of the simulation, its free body parked for the next cut
     w = robot.world
-    geom = int(w.model.body_geomadr[w.loose_body[w.loose_of[bid]]])
-    assert (
-        w.model.geom_contype[geom] != 0
-        and w.model.body_gravcomp[w.loose_body[w.loose_of[bid]]] == 0
-    )
+    assert bid not in w.held and bid in w.retired and bid not in w.loose_of
+    assert bid not in robot.truth.inside_gripper() and not robot.gripper.read().berry_present
+    assert bid in robot.truth.cut()
+    robot.advance(2.0)  # nothing left to blow up (MuJoCo warns and resets when it does)
+    assert np.all(np.isfinite(w.data.qpos)) and np.all(np.abs(w.data.qvel) < 50)
 
 
 def test_ir_offset_follows_the_berry(robot: SimRobot) -> None:
