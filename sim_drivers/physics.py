@@ -513,6 +513,18 @@ class World:
             mujoco.mj_step(m, d)
             self._stepped = self._placed
             self._log_contacts()
+            if len(self.loose_of) > len(self.held):
+                self._retire_fallen()
+
+    #: m: a cut berry falling below this has dropped out of reach of the arm (whose tool
+    #: works at z >= 0) to the ground; it leaves the simulation (there is no floor).
+    FALLEN_Z = -0.2
+
+    def _retire_fallen(self) -> None:
+        d = self.data
+        for bid, slot in list(self.loose_of.items()):
+            if bid not in self.held and d.xpos[self.loose_body[slot], 2] < self.FALLEN_Z:
+                self._park(bid, slot)
 
     def _log_contacts(self) -> None:
         """Gripper contacts of the step just taken: per-finger force and penetration, and
@@ -764,19 +776,30 @@ class World:
             out.append(bid)
             if slot is None:
                 continue
-            lb = self.loose_body[slot]
-            qadr = int(m.jnt_qposadr[m.body_jntadr[lb]])
-            vadr = int(m.jnt_dofadr[m.body_jntadr[lb]])
-            d.qpos[qadr : qadr + 3] = (slot * 0.2, 0.0, -5.0)  # its parking place
-            d.qpos[qadr + 3 : qadr + 7] = (1.0, 0.0, 0.0, 0.0)
-            d.qvel[vadr : vadr + 6] = 0.0
-            m.body_gravcomp[lb] = 1.0
-            self.loose_of.pop(bid, None)
-            self._slot_berry[slot] = None
-            self.retired.add(bid)
+            self._park(bid, slot, forward=False)
         if out:
             mujoco.mj_forward(m, d)
         return out
+
+    def _park(self, bid: int, slot: int, forward: bool = True) -> None:
+        """Take cut berry ``bid`` out of the simulation: its free body goes back to its
+        parking place (no contacts, no gravity) for the next cut."""
+        m, d = self.model, self.data
+        lb = self.loose_body[slot]
+        qadr = int(m.jnt_qposadr[m.body_jntadr[lb]])
+        vadr = int(m.jnt_dofadr[m.body_jntadr[lb]])
+        d.qpos[qadr : qadr + 3] = (slot * 0.2, 0.0, -5.0)
+        d.qpos[qadr + 3 : qadr + 7] = (1.0, 0.0, 0.0, 0.0)
+        d.qvel[vadr : vadr + 6] = 0.0
+        geom = int(m.body_geomadr[lb])
+        m.geom_contype[geom] = 0
+        m.geom_conaffinity[geom] = 0
+        m.body_gravcomp[lb] = 1.0
+        self.loose_of.pop(bid, None)
+        self._slot_berry[slot] = None
+        self.retired.add(bid)
+        if forward:
+            mujoco.mj_forward(m, d)
 
     def _carry_held(self) -> None:
         m, d = self.model, self.data
