@@ -49,7 +49,7 @@ from typing import Any
 
 import numpy as np
 
-from harvester.config import ConfigError
+from harvester.config import ConfigError, read_toml
 from harvester.geometry import Transform
 from harvester.hardware import CameraIntrinsics
 
@@ -359,19 +359,7 @@ def calibration_from_mapping(data: dict[str, Any], source: str = "<calibration>"
 def load_calibration(path: str | Path) -> Calibration:
     """The calibration in the TOML file at ``path``; :class:`CalibrationError` if it is
     unreadable, malformed or implausible."""
-    source = str(path)
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except OSError as exc:
-        raise CalibrationError(source, None, f"cannot read the file: {exc.strerror or exc}"
-                               ) from None
-    except UnicodeDecodeError:
-        raise CalibrationError(source, None, "not a UTF-8 text file") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise CalibrationError(source, None, f"invalid TOML: {exc}") from None
-    return calibration_from_mapping(data, source)
+    return calibration_from_mapping(read_toml(path, CalibrationError), str(path))
 
 
 def check_intrinsics(cal: Calibration, actual: CameraIntrinsics, source: str = "") -> None:

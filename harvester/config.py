@@ -560,18 +560,23 @@ def load_config(path: str | Path | None = None) -> Config:
     """The defaults, or the defaults with the TOML file at ``path`` merged over them."""
     if path is None:
         return Config()
+    return config_from_mapping(read_toml(path), str(path))
+
+
+def read_toml(path: str | Path, error: type[ConfigError] = ConfigError) -> dict[str, Any]:
+    """The TOML file at ``path`` as a mapping; an ``error`` naming the file when it cannot
+    be read or parsed."""
     source = str(path)
     try:
         text = Path(path).read_text(encoding="utf-8")
     except OSError as exc:
-        raise ConfigError(source, None, f"cannot read the file: {exc.strerror or exc}") from None
+        raise error(source, None, f"cannot read the file: {exc.strerror or exc}") from None
     except UnicodeDecodeError:
-        raise ConfigError(source, None, "not a UTF-8 text file") from None
+        raise error(source, None, "not a UTF-8 text file") from None
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(source, None, f"invalid TOML: {exc}") from None
-    return config_from_mapping(data, source)
+        raise error(source, None, f"invalid TOML: {exc}") from None
 
 
 # --------------------------------------------------------------------------------------
