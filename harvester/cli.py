@@ -244,9 +244,9 @@ def _diagram(args: argparse.Namespace, config: Config) -> int:
 def _operations(sub: argparse._SubParsersAction) -> None:
     """``daemon``, ``control``, ``debug``, ``report`` and ``plot``: each module adds its own
     subcommands (harvester/daemon.py, debug.py, report.py, plot.py)."""
-    from harvester import cli_calibrate, daemon, debug, plot, report
+    from harvester import cli_calibrate, cli_detector, daemon, debug, plot, report
 
-    for module in (daemon, debug, report, plot, cli_calibrate):
+    for module in (daemon, debug, report, plot, cli_calibrate, cli_detector):
         module.add_subcommands(sub)
 
 
@@ -329,6 +329,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p_acc.add_argument("--frames", type=int, default=50, help="frames per cultivar (max 50)")
     p_acc.set_defaults(func=_sim_accuracy)
+    from harvester.cli_detector import add_sim_subcommands
+
+    add_sim_subcommands(sim_sub)
     p_fw = sim_sub.add_parser(
         "firmware", help="serve the emulated arm and gripper firmware on a pseudo-terminal"
     )

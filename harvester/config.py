@@ -321,7 +321,19 @@ class PerceptionConfig:
     mask_erode_px: int = _field(
         2, "mask erosion before localising (drops flying pixels at edges)", unit="px", ge=0, le=20
     )
-    detector: str = _field("colour", "detector implementation", choices=("colour",))
+    detector: str = _field(
+        "colour",
+        "detector implementation: 'colour' (HSI thresholds) or 'learned' (the torch instance "
+        "segmenter, harvester train-detector)",
+        choices=("colour", "learned"),
+    )
+    detector_weights: str = _field(
+        "", "learned detector: weights file; empty: the weights shipped in the package"
+    )
+    detector_device: str = _field(
+        "auto", "learned detector: where it runs ('auto': CUDA when available)",
+        choices=("auto", "cpu", "cuda"),
+    )
 
     def _cross_check(self) -> Iterator[tuple[str, str]]:
         for name, lo, hi in (

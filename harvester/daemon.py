@@ -426,7 +426,11 @@ class Daemon:
                 return
             try:
                 new = load_config(self.config_path)
-            except ConfigError as exc:
+                if new.perception.detector == "learned":  # its weights file must load too
+                    from harvester.perception.pipeline import make_detector
+
+                    make_detector(new.perception)
+            except (ConfigError, ValueError) as exc:
                 self.log.error(
                     "config_rejected", error=str(exc), keeping=config_digest(self.config)
                 )

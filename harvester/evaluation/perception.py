@@ -29,7 +29,8 @@ import numpy as np
 from harvester.config import Config
 from harvester.geometry import Box
 from harvester.perception.deproject import deproject
-from harvester.perception.pipeline import perceive
+from harvester.perception.detector import Detector
+from harvester.perception.pipeline import make_detector, perceive
 from harvester.perception.roi import count_blocks, occupancy
 from sim_drivers.robot import SimRobot
 from sim_drivers.scene import ID_GRIPPER, ID_TABLE, ID_TUBES
@@ -119,11 +120,11 @@ def _ground_truth_occupancy(
     return occupancy(count_blocks(arm, box.lo, box.hi), config.roi.thresholds)
 
 
-def evaluate_frame(robot: SimRobot, config: Config) -> Tally:
-    """Score one frame of ``robot``'s camera."""
+def evaluate_frame(robot: SimRobot, config: Config, detector: Detector | None = None) -> Tally:
+    """Score one frame of ``robot``'s camera (``detector``: the configuration's if None)."""
     frame = robot.camera.capture()
     inst = frame.extra["instance"]
-    targets = perceive(frame, robot.camera_to_arm, config)
+    targets = perceive(frame, robot.camera_to_arm, config, detector)
     truth = robot.truth.berry_positions()
     ripe = {b.id for b in robot.world.scene.ripe_berries if b.id not in robot.world.retired}
     tally = Tally(detections=len(targets))
@@ -161,10 +162,11 @@ def evaluate(
     cultivar: str, seeds: tuple[int, ...] = PERCEPTION_SEEDS, config: Config | None = None
 ) -> AccuracyReport:
     config = config or Config()
+    detector = make_detector(config.perception)
     total = Tally()
     for seed in seeds:
         robot = SimRobot.from_seed(seed, cultivar, config)
-        total.add(evaluate_frame(robot, config))
+        total.add(evaluate_frame(robot, config, detector))
     return AccuracyReport(cultivar, len(seeds), total)
 
 

@@ -86,6 +86,11 @@ def make_detector(config: PerceptionConfig) -> Detector:
                 depth_jump=config.depth_jump,
             )
         )
+    if config.detector == "learned":
+        from harvester.perception.learned import LearnedDetector  # torch: only when asked
+
+        return LearnedDetector(config.detector_weights or None, config.detector_device,
+                               min_area_px=config.min_area_px)
     raise ValueError(f"perception.detector: unknown detector {config.detector!r}")
 
 

@@ -1,0 +1,186 @@
+"""The learned detector's commands.
+
+    harvester train-detector (--sim N | --data DIR) [--epochs E] [--out FILE] [--seed S]
+    harvester sim dataset --frames N --out DIR [--first-seed S]
+    harvester sim detectors [--frames N] [--weights FILE]
+
+``train-detector`` renders ``N`` simulated frames (seeds from
+:data:`~harvester.perception.dataset.TRAIN_SEED0`, the cultivars in turn) or reads a
+dataset folder (``docs/dataset.md``), trains with a progress bar on stderr, scores the
+held-out frames (the comparison seeds for ``--sim``, a seeded tenth of the folder for
+``--data``) and writes the weights. ``sim detectors`` prints the colour and the learned
+detector side by side on the held-out simulated frames.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from harvester.config import Config
+
+
+class _Bar:
+    """A one-line progress bar on stderr (a line per tenth when stderr is not a terminal)."""
+
+    def __init__(self, label: str) -> None:
+        self.label = label
+        self.tty = sys.stderr.isatty()
+        self.t0 = time.perf_counter()
+        self.last_tenth = -1
+
+    def __call__(self, step: int, steps: int, loss: float) -> None:
+        frac = step / max(1, steps)
+        eta = (time.perf_counter() - self.t0) / max(frac, 1e-9) * (1 - frac)
+        text = (f"{self.label} [{'#' * int(30 * frac):<30}] {step}/{steps} "
+                f"loss {loss:.3f} eta {eta:4.0f} s")
+        if self.tty:
+            print("\r" + text, end="\n" if step == steps else "", file=sys.stderr, flush=True)
+        elif int(10 * frac) != self.last_tenth or step == steps:
+            self.last_tenth = int(10 * frac)
+            print(text, file=sys.stderr, flush=True)
+
+
+def _workers(n: int | None) -> int:
+    import os
+
+    return n if n else max(1, min(4, os.cpu_count() or 1))
+
+
+def _command(args: argparse.Namespace) -> str:
+    """The command line that repeats this training run."""
+    src = f"--sim {args.sim}" if args.sim is not None else f"--data {args.data}"
+    parts = [f"harvester train-detector {src} --epochs {args.epochs} --batch {args.batch}",
+             f"--seed {args.seed}"]
+    if args.max_steps is not None:
+        parts.append(f"--max-steps {args.max_steps}")
+    return " ".join(parts)
+
+
+def _train(args: argparse.Namespace, config: Config) -> int:
+    import torch
+
+    from harvester.evaluation.detector import evaluate_detector, format_comparison
+    from harvester.perception import dataset as ds
+    from harvester.perception.learned import LearnedDetector, ModelMeta, save_weights
+    from harvester.perception.training import TrainParams, train
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    meta = ModelMeta()
+    workers = _workers(args.workers)
+    if args.sim is not None:
+        if args.sim < 1:
+            raise ValueError("--sim: the number of frames must be at least 1")
+        print(f"rendering {args.sim} simulated frames ({workers} processes) ...",
+              file=sys.stderr, flush=True)
+        train_jobs = ds.sim_jobs(args.sim)
+        targets = [ds.make_targets(s, meta.scale) for s in ds.sim_samples(train_jobs, workers)]
+        heldout = list(ds.sim_samples(ds.sim_jobs(args.heldout, ds.HELDOUT_SEEDS[0]), workers))
+        source = f"sim: {args.sim} frames, seeds {train_jobs[0][0]}..{train_jobs[-1][0]}"
+    else:
+        root = Path(args.data)
+        names = ds.dataset_names(root)
+        rng = np.random.default_rng(args.seed)
+        order = rng.permutation(len(names))
+        n_held = max(1, len(names) // 10) if len(names) > 1 else 0
+        held = {names[i] for i in order[:n_held]}
+        targets = [ds.make_targets(ds.read_sample(root, n), meta.scale)
+                   for n in names if n not in held]
+        heldout = [ds.read_sample(root, n) for n in sorted(held)]
+        source = f"data: {root} ({len(targets)} training, {len(heldout)} held out)"
+    params = TrainParams(epochs=args.epochs, batch=args.batch, seed=args.seed,
+                         max_steps=args.max_steps)
+    print(f"training on {len(targets)} images ({source}), {params.epochs} epochs, "
+          f"seed {params.seed}, {torch.get_num_threads()} threads", file=sys.stderr, flush=True)
+    result = train(targets, params, meta, progress=_Bar("training"))
+    meta = ModelMeta(
+        scale=meta.scale, widths=meta.widths,
+        trained=(("command", _command(args)), ("source", source), ("seed", str(params.seed)),
+                 ("epochs", str(params.epochs)), ("steps", str(result.steps)),
+                 ("threads", str(torch.get_num_threads())),
+                 ("final_loss", f"{result.losses[-1]:.4f}"),
+                 ("torch", str(torch.__version__))),
+    )
+    out = Path(args.out)
+    save_weights(out, result.model, meta)
+    print(f"trained {result.steps} steps in {result.seconds:.0f} s; final loss "
+          f"{result.losses[-1]:.4f}; weights written to {out}", file=sys.stderr)
+    if heldout:
+        learned = LearnedDetector.from_model(result.model, meta,
+                                             min_area_px=config.perception.min_area_px)
+        tally = evaluate_detector(learned, heldout)
+        print(f"held-out frames: {len(heldout)}")
+        print(format_comparison({"learned": tally}))
+    return 0
+
+
+def _sim_dataset(args: argparse.Namespace, config: Config) -> int:
+    from harvester.perception import dataset as ds
+
+    jobs = ds.sim_jobs(args.frames, args.first_seed)
+    n = ds.write_dataset(Path(args.out), ds.sim_samples(jobs, _workers(args.workers)),
+                         source=f"harvester sim dataset, seeds {jobs[0][0]}..{jobs[-1][0]}")
+    print(f"{n} frames written to {args.out}")
+    return 0
+
+
+def _sim_detectors(args: argparse.Namespace, config: Config) -> int:
+    from harvester.evaluation.detector import evaluate_detector, format_comparison
+    from harvester.perception import dataset as ds
+    from harvester.perception.learned import LearnedDetector
+    from harvester.perception.pipeline import make_detector
+
+    pc = config.perception
+    colour = make_detector(replace(pc, detector="colour"))
+    learned = LearnedDetector(args.weights or pc.detector_weights or None,
+                              pc.detector_device, min_area_px=pc.min_area_px)
+    jobs = ds.sim_jobs(args.frames, ds.HELDOUT_SEEDS[0])
+    print(f"rendering {len(jobs)} held-out simulated frames (seeds {jobs[0][0]}..{jobs[-1][0]}) "
+          "...", file=sys.stderr, flush=True)
+    samples = list(ds.sim_samples(jobs, _workers(args.workers)))
+    tallies = {"colour": evaluate_detector(colour, samples),
+               "learned": evaluate_detector(learned, samples)}
+    print(f"detectors on {len(samples)} held-out simulated frames "
+          f"(seeds {jobs[0][0]}..{jobs[-1][0]}, both cultivars)")
+    print(format_comparison(tallies))
+    return 0
+
+
+def add_subcommands(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train-detector",
+                       help="train the learned detector on simulated frames or a dataset folder")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--sim", type=int, metavar="N", help="train on N simulated frames")
+    src.add_argument("--data", metavar="DIR", help="train on a dataset folder (docs/dataset.md)")
+    p.add_argument("--epochs", type=int, default=40)
+    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--seed", type=int, default=1, help="seed of initialisation and augmentation")
+    p.add_argument("--out", default="berry_seg.pt", help="weights file to write")
+    p.add_argument("--heldout", type=int, default=20,
+                   help="--sim: held-out simulated frames to score (default 20)")
+    p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps")
+    p.add_argument("--workers", type=int, default=None, help="processes rendering frames")
+    p.add_argument("--threads", type=int, default=None, help="torch threads")
+    p.set_defaults(func=_train)
+
+
+def add_sim_subcommands(sim_sub: argparse._SubParsersAction) -> None:
+    p = sim_sub.add_parser("dataset", help="write labelled simulated frames (docs/dataset.md)")
+    p.add_argument("--frames", type=int, default=100)
+    p.add_argument("--first-seed", type=int, default=100_000)
+    p.add_argument("--out", required=True, help="dataset folder")
+    p.add_argument("--workers", type=int, default=None)
+    p.set_defaults(func=_sim_dataset)
+    p = sim_sub.add_parser("detectors",
+                           help="colour and learned detector side by side on held-out frames")
+    p.add_argument("--frames", type=int, default=40, help="held-out frames (max 40)")
+    p.add_argument("--weights", help="weights file (default: perception.detector_weights or "
+                   "the shipped file)")
+    p.add_argument("--workers", type=int, default=None)
+    p.set_defaults(func=_sim_detectors)
