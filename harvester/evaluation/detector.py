@@ -34,9 +34,6 @@ MATCH_IOU = 0.5
 TOUCH_PX = 2
 CATEGORIES = ("all", "partly occluded", "touching")
 
-#: Goals for the learned detector from the perception issue (recall and precision).
-GOALS = {"recall": 0.95, "precision": 0.95}
-
 
 @dataclass
 class CategoryTally:
