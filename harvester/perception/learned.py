@@ -289,7 +289,8 @@ class LearnedDetector:
             raise ValueError(f"RGB image must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
         fg, heat, offset = self.maps(rgb)
         labels, scores = decode(fg, heat, offset, self.params)
-        return instances_to_detections(labels, scores, fg, rgb.shape[:2], self.min_area_px)
+        return instances_to_detections(labels, scores, fg, rgb.shape[:2], self.min_area_px,
+                                       self.params.fg_threshold)
 
 
 def instances_to_detections(
