@@ -67,7 +67,7 @@ def _train(args: argparse.Namespace, config: Config) -> int:
 
     from harvester.evaluation.detector import evaluate_detector, format_comparison
     from harvester.perception import dataset as ds
-    from harvester.perception.learned import LearnedDetector, ModelMeta, save_weights
+    from harvester.perception.learned import LearnedDetector, ModelMeta, pick_device, save_weights
     from harvester.perception.training import TrainParams, train
 
     if args.threads:
@@ -98,12 +98,13 @@ def _train(args: argparse.Namespace, config: Config) -> int:
                          max_steps=args.max_steps)
     print(f"training on {len(targets)} images ({source}), {params.epochs} epochs, "
           f"seed {params.seed}, {torch.get_num_threads()} threads", file=sys.stderr, flush=True)
-    result = train(targets, params, meta, progress=_Bar("training"))
+    device = pick_device(args.device)
+    result = train(targets, params, meta, progress=_Bar(f"training ({device})"), device=device)
     meta = ModelMeta(
         scale=meta.scale, widths=meta.widths,
         trained=(("command", _command(args)), ("source", source), ("seed", str(params.seed)),
                  ("epochs", str(params.epochs)), ("steps", str(result.steps)),
-                 ("threads", str(torch.get_num_threads())),
+                 ("threads", str(torch.get_num_threads())), ("device", device),
                  ("final_loss", f"{result.losses[-1]:.4f}"),
                  ("torch", str(torch.__version__))),
     )
@@ -167,6 +168,8 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps")
     p.add_argument("--workers", type=int, default=None, help="processes rendering frames")
     p.add_argument("--threads", type=int, default=None, help="torch threads")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="cpu",
+                   help="where to train (default cpu: reproducible; auto: CUDA when available)")
     p.set_defaults(func=_train)
 
 

@@ -182,6 +182,16 @@ def test_bad_weights_files_are_refused(tmp_path) -> None:
         load_weights(wrong)
 
 
+def test_device_choice() -> None:
+    from harvester.perception.learned import pick_device
+
+    assert pick_device("cpu") == "cpu"
+    assert pick_device("auto") == ("cuda" if torch.cuda.is_available() else "cpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="no CUDA device"):
+            pick_device("cuda")
+
+
 def test_configuration_selects_the_learned_detector(tmp_path) -> None:
     cfg = Config()
     cfg = replace(cfg, perception=replace(cfg.perception, detector="learned"))
