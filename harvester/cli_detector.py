@@ -5,7 +5,7 @@
     harvester sim detectors [--frames N] [--weights FILE]
 
 ``train-detector`` renders ``N`` simulated frames (seeds from
-:data:`~harvester.perception.dataset.TRAIN_SEED0`, the cultivars in turn) or reads a
+:data:`~sim_drivers.dataset.TRAIN_SEED0`, the cultivars in turn) or reads a
 dataset folder (``docs/dataset.md``), trains with a progress bar on stderr, scores the
 held-out frames (the comparison seeds for ``--sim``, a seeded tenth of the folder for
 ``--data``) and writes the weights. ``sim detectors`` prints the colour and the learned
@@ -69,6 +69,7 @@ def _train(args: argparse.Namespace, config: Config) -> int:
     from harvester.perception import dataset as ds
     from harvester.perception.learned import LearnedDetector, ModelMeta, pick_device, save_weights
     from harvester.perception.training import TrainParams, train
+    from sim_drivers import dataset as simds
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -79,9 +80,11 @@ def _train(args: argparse.Namespace, config: Config) -> int:
             raise ValueError("--sim: the number of frames must be at least 1")
         print(f"rendering {args.sim} simulated frames ({workers} processes) ...",
               file=sys.stderr, flush=True)
-        train_jobs = ds.sim_jobs(args.sim)
-        targets = [ds.make_targets(s, meta.scale) for s in ds.sim_samples(train_jobs, workers)]
-        heldout = list(ds.sim_samples(ds.sim_jobs(args.heldout, ds.HELDOUT_SEEDS[0]), workers))
+        train_jobs = simds.sim_jobs(args.sim)
+        targets = [ds.make_targets(s, meta.scale)
+                   for s in simds.sim_samples(train_jobs, workers)]
+        heldout = list(simds.sim_samples(simds.sim_jobs(args.heldout, simds.HELDOUT_SEEDS[0]),
+                                         workers))
         source = f"sim: {args.sim} frames, seeds {train_jobs[0][0]}..{train_jobs[-1][0]}"
     else:
         root = Path(args.data)
@@ -123,9 +126,11 @@ def _train(args: argparse.Namespace, config: Config) -> int:
 
 def _sim_dataset(args: argparse.Namespace, config: Config) -> int:
     from harvester.perception import dataset as ds
+    from sim_drivers import dataset as simds
 
-    jobs = ds.sim_jobs(args.frames, args.first_seed)
-    n = ds.write_dataset(Path(args.out), ds.sim_samples(jobs, _workers(args.workers)),
+    first = simds.TRAIN_SEED0 if args.first_seed is None else args.first_seed
+    jobs = simds.sim_jobs(args.frames, first)
+    n = ds.write_dataset(Path(args.out), simds.sim_samples(jobs, _workers(args.workers)),
                          source=f"harvester sim dataset, seeds {jobs[0][0]}..{jobs[-1][0]}")
     print(f"{n} frames written to {args.out}")
     return 0
@@ -133,18 +138,18 @@ def _sim_dataset(args: argparse.Namespace, config: Config) -> int:
 
 def _sim_detectors(args: argparse.Namespace, config: Config) -> int:
     from harvester.evaluation.detector import evaluate_detector, format_comparison
-    from harvester.perception import dataset as ds
     from harvester.perception.learned import LearnedDetector
     from harvester.perception.pipeline import make_detector
+    from sim_drivers import dataset as simds
 
     pc = config.perception
     colour = make_detector(replace(pc, detector="colour"))
     learned = LearnedDetector(args.weights or pc.detector_weights or None,
                               pc.detector_device, min_area_px=pc.min_area_px)
-    jobs = ds.sim_jobs(args.frames, ds.HELDOUT_SEEDS[0])
+    jobs = simds.sim_jobs(args.frames, simds.HELDOUT_SEEDS[0])
     print(f"rendering {len(jobs)} held-out simulated frames (seeds {jobs[0][0]}..{jobs[-1][0]}) "
           "...", file=sys.stderr, flush=True)
-    samples = list(ds.sim_samples(jobs, _workers(args.workers)))
+    samples = list(simds.sim_samples(jobs, _workers(args.workers)))
     tallies = {"colour": evaluate_detector(colour, samples),
                "learned": evaluate_detector(learned, samples)}
     print(f"detectors on {len(samples)} held-out simulated frames "
@@ -176,7 +181,8 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
 def add_sim_subcommands(sim_sub: argparse._SubParsersAction) -> None:
     p = sim_sub.add_parser("dataset", help="write labelled simulated frames (docs/dataset.md)")
     p.add_argument("--frames", type=int, default=100)
-    p.add_argument("--first-seed", type=int, default=100_000)
+    p.add_argument("--first-seed", type=int, default=None,
+                   help="first scene seed (default: the training seeds' first, 100000)")
     p.add_argument("--out", required=True, help="dataset folder")
     p.add_argument("--workers", type=int, default=None)
     p.set_defaults(func=_sim_dataset)

@@ -616,3 +616,20 @@ def test_only_device_free_sections_reload_between_attempts():
     )
     assert live_change(base, harvest) and live_change(base, base)
     assert not live_change(base, motion)  # the devices were built with the motion limits
+
+
+def test_reload_rejects_a_learned_detector_whose_weights_do_not_load(tmp_path):
+    import io
+
+    from harvester.daemon import Daemon
+    from harvester.platform import OperatorPlatform
+
+    cfg = tmp_path / "robot.toml"
+    d = Daemon(Config(), OperatorPlatform(0), config_path=str(cfg), log_stream=io.StringIO())
+    cfg.write_text(f'[perception]\ndetector = "learned"\n'
+                   f'detector_weights = "{tmp_path / "missing.pt"}"\n')
+    d.reload()
+    assert d._pending is None  # rejected: the running configuration stays
+    cfg.write_text('[perception]\ndetector = "learned"\n')  # the shipped weights
+    d.reload()
+    assert d._pending is not None and d._pending.perception.detector == "learned"

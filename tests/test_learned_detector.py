@@ -32,6 +32,7 @@ from harvester.perception.learned import (
 )
 from harvester.perception.pipeline import make_detector, perceive
 from harvester.perception.training import TrainParams, lr_factor, train
+from sim_drivers import dataset as simds
 
 # --------------------------------------------------------------------------------------
 # Small synthetic samples (no simulator)
@@ -212,7 +213,7 @@ def test_configuration_selects_the_learned_detector(tmp_path) -> None:
 
 @pytest.fixture(scope="module")
 def heldout_sample() -> ds.Sample:
-    return ds.sim_sample(ds.HELDOUT_SEEDS[0], "murano")
+    return simds.sim_sample(simds.HELDOUT_SEEDS[0], "murano")
 
 
 def test_detects_on_a_fixed_simulated_frame(heldout_sample) -> None:
@@ -231,7 +232,7 @@ def test_perceive_with_the_learned_detector(heldout_sample) -> None:
 
     cfg = Config()
     cfg = replace(cfg, perception=replace(cfg.perception, detector="learned"))
-    robot = SimRobot.from_seed(ds.HELDOUT_SEEDS[0], "murano", cfg)
+    robot = SimRobot.from_seed(simds.HELDOUT_SEEDS[0], "murano", cfg)
     targets = perceive(robot.camera.capture(), robot.camera_to_arm, cfg)
     truth = robot.truth.berry_positions()
     ripe = [truth[b.id] for b in robot.world.scene.ripe_berries]
@@ -304,7 +305,8 @@ def test_learned_detector_meets_the_perception_goals(cultivar) -> None:
 
 @pytest.mark.slow
 def test_learned_beats_colour_on_occluded_and_touching_berries() -> None:
-    samples = list(ds.sim_samples(ds.sim_jobs(len(ds.HELDOUT_SEEDS), ds.HELDOUT_SEEDS[0]), 2))
+    jobs = simds.sim_jobs(len(simds.HELDOUT_SEEDS), simds.HELDOUT_SEEDS[0])
+    samples = list(simds.sim_samples(jobs, 2))
     pc = Config().perception
     colour = evaluate_detector(make_detector(pc), samples)
     learned = evaluate_detector(LearnedDetector(device="cpu", min_area_px=pc.min_area_px),

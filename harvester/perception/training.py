@@ -91,8 +91,7 @@ def make_batch(
         if augment:
             if rng.random() < 0.5:
                 img, fg, heat, off = img[:, :, ::-1], fg[:, ::-1], heat[:, ::-1], off[:, :, ::-1]
-                off = off.copy()
-                off[1] = -off[1]
+                off[1] = -off[1]  # a view of this batch's own copy
             gain = rng.uniform(0.55, 1.45) * rng.uniform(0.85, 1.15, size=3)
             gamma = rng.uniform(0.75, 1.35)
             img = 255.0 * (np.clip(img * gain[:, None, None], 0, 255) / 255.0) ** gamma
