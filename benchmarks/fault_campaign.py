@@ -40,7 +40,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from harvester.app import run_harvest
+from harvester.app.compose import run_harvest
 from harvester.config import Config
 from harvester.logs import configure_logging
 from harvester.records import AttemptStore, Outcome
@@ -124,14 +124,14 @@ def campaign_run(
     wall = time.perf_counter() - t0
     for timer in timers:
         timer.cancel()
-    extra = seen["ctx"].devices.extra
-    emu, link, robot = extra["emulator"], extra["link"], extra["robot"]
+    devices = seen["ctx"].devices
+    emu, link, robot = devices.extra["emulator"], devices.extra["link"], devices.simulator
     with AttemptStore(db) as store:
         records = store.attempts(summary["run_id"])
     unfinished = [r.id for r in records if r.outcome not in (Outcome.SUCCESS, Outcome.FAILURE)]
     fault_ended = [r for r in records if r.failure_reason == "driver_fault"]
     at_rest = bool(np.all(np.abs(robot.arm.qd) < REST_SPEED))
-    closed_at = float(extra.get("closed_at", np.inf))
+    closed_at = float(devices.extra.get("closed_at", np.inf))
     raised = [r for r in emu.fault_log if r.active]
     during = sorted({r.reason for r in raised if r.time < closed_at})
     after = sorted({r.reason for r in raised if r.time >= closed_at})

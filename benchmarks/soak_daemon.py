@@ -45,7 +45,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from harvester.control import ControlError, request  # noqa: E402
+from harvester.app.daemon.control import ControlError, request  # noqa: E402
 
 
 def _vm(pid: int, key: str) -> float | None:
@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     for p in (db, Path(f"{db}-wal"), Path(f"{db}-shm")):
         p.unlink(missing_ok=True)
     cmd = [
-        sys.executable, "-m", "harvester.cli", "--config", str(config), "daemon",
+        sys.executable, "-m", "harvester.app.cli", "--config", str(config), "daemon",
         "--db", str(db), "--control", str(control), "--sections", str(args.sections),
         "--seed", str(args.seed), "--cultivar", args.cultivar,
     ]  # fmt: skip

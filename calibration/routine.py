@@ -164,7 +164,7 @@ class ExtrinsicResult:
         """The calibration file's content for this result."""
         k = devices.camera.intrinsics
         c = config.calibration
-        source = "sim" if devices.name.startswith("sim") else (
+        source = "sim" if devices.simulated else (
             "realsense" if "realsense" in type(devices.camera).__name__.lower() else "config")
         when = date or dt.datetime.now(dt.UTC).replace(microsecond=0).isoformat()
         return Calibration(

@@ -11,30 +11,25 @@ No implementation lives here.
 from __future__ import annotations
 
 import enum
-from collections.abc import Callable
+import threading
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
+
+# The device errors live with every other error type, in ``harvester.errors``; they are
+# re-exported here because every driver meets them through this module.
+from harvester.errors import DeviceFault, EmergencyStop, HardwareError
 
 if TYPE_CHECKING:
     from harvester.geometry import Transform
 
-# --------------------------------------------------------------------------------------
-# Errors
-# --------------------------------------------------------------------------------------
-
-
-class HardwareError(RuntimeError):
-    """A device could not do what was asked (timeout, link lost, refused command)."""
-
-
-class DeviceFault(HardwareError):
-    """A device reported a fault; the controller must go to its ``fault`` state."""
-
-
-class EmergencyStop(HardwareError):
-    """The emergency stop is engaged; nothing moves until it is released and reset."""
+__all__ = [
+    "Arm", "Backend", "Camera", "CameraIntrinsics", "CutterState", "DeviceFault", "Devices",
+    "EmergencyStop", "Gripper", "GripperReading", "GroundTruth", "HardwareError",
+    "JointState", "Platform", "RGBDFrame", "Section", "Simulator",
+]
 
 
 # --------------------------------------------------------------------------------------
@@ -194,13 +189,49 @@ class Camera(Protocol):
 # --------------------------------------------------------------------------------------
 
 
+@runtime_checkable
+class GroundTruth(Protocol):
+    """What a simulator knows about its plants that no sensor tells (for scoring)."""
+
+    def berry_positions(self) -> dict[int, np.ndarray]:
+        """Berry id -> true centre in the arm frame."""
+
+    def damaged(self, target: int | None = None) -> list[int]:
+        """Non-target berries hit hard enough to bruise since the last :meth:`reset_hits`."""
+
+    def reset_hits(self) -> None:
+        """Forget the hits recorded so far."""
+
+
+@runtime_checkable
+class Simulator(Protocol):
+    """What a simulated backend offers the application beyond the device Protocols:
+    ground truth, the true camera mount, and a calibration marker on the gripper. The
+    controller (``states``) never uses it; evaluation and calibration do."""
+
+    @property
+    def truth(self) -> GroundTruth:
+        """The ground truth of the simulated plants."""
+
+    @property
+    def camera_to_arm(self) -> Transform:
+        """The true camera-to-arm transform (what a calibration should find)."""
+
+    def mount_marker(self, diameter: float, offset: Any) -> None:
+        """Put a calibration sphere of ``diameter`` m at ``offset`` from the tool point."""
+
+
 @dataclass
 class Devices:
     """The robot as the controller sees it: the three devices, the camera's extrinsics, and
     the clock. ``sleep(dt)`` waits ``dt`` seconds: real time on hardware, simulated time in
-    the simulator (it advances the physics). ``close`` releases the devices. ``extra`` holds
-    what a backend offers beyond the Protocols (the simulator's ground truth, say); the
-    controller never relies on it."""
+    the simulator (it advances the physics). ``close`` releases the devices.
+
+    ``simulator`` is what a simulated backend offers beyond the Protocols (ground truth, the
+    true mount, a marker; ``None`` on real hardware) and ``simulated`` says whether the
+    physics is simulated; callers ask these, never the backend's name. ``extra`` holds
+    backend internals for tests and benchmarks (the HIL emulator and link); no application
+    or controller code reads it."""
 
     arm: Arm
     gripper: Gripper
@@ -210,4 +241,55 @@ class Devices:
     sleep: Callable[[float], None]
     name: str = "unknown"
     close: Callable[[], None] = lambda: None
+    simulator: Simulator | None = None
     extra: dict[str, object] = field(default_factory=dict)
+
+    @property
+    def simulated(self) -> bool:
+        """Whether these devices move in a simulation (``sim``, ``hil``)."""
+        return self.simulator is not None
+
+
+# --------------------------------------------------------------------------------------
+# The platform and the backend
+# --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Section:
+    """One plant section in front of the robot. ``options`` are the backend options to
+    build the devices for it with (the simulator's scene seed and cultivar)."""
+
+    index: int
+    name: str
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+
+@runtime_checkable
+class Platform(Protocol):
+    """The mobile platform that carries the robot along the table."""
+
+    def next_section(self, stop: threading.Event) -> Section | None:
+        """Move to the next section (the first call: the one the robot stands at) and
+        block until the platform has arrived; ``None`` at the end of the row or once
+        ``stop`` is set."""
+
+    def close(self) -> None:
+        """Release the platform."""
+
+
+@dataclass(frozen=True)
+class Backend:
+    """A backend as registered under the entry-point group ``harvester.backends``: how to
+    build its devices, and what it offers. ``platform(first_seed=, cultivar=, sections=,
+    travel_s=)`` builds the platform that carries it, or is ``None`` when the backend has
+    none of its own (the operator then moves the robot and says so). Calling the backend
+    is calling ``create(config, **options)``."""
+
+    name: str
+    create: Callable[..., Devices]
+    simulated: bool
+    platform: Callable[..., Platform] | None = None
+
+    def __call__(self, config: Any, **options: Any) -> Devices:
+        return self.create(config, **options)

@@ -24,12 +24,13 @@ from typing import Any
 
 import numpy as np
 
+from harvester.stages import RECORDED_STAGES
+
 SCHEMA_VERSION = 1
 
-#: The separation stages of the paper, and the whole process.
 #: Stages with a recorded outcome: ``align`` (closed-loop alignment; its detail holds the
 #: corrections), the paper's three separation stages, and the whole attempt.
-STAGES = ("align", "bottom", "central", "top", "whole")
+STAGES = RECORDED_STAGES
 
 
 class FailureReason(enum.Enum):

@@ -1,13 +1,14 @@
 """The ``sim`` backend: a seeded simulated plant section behind the hardware Protocols.
 
-Registered as the entry point ``sim`` of the group ``harvester.backends``.
+Registered as the entry point ``sim`` of the group ``harvester.backends`` (:data:`BACKEND`).
 """
 
 from __future__ import annotations
 
 from harvester.config import Config
-from harvester.hardware import Devices
+from harvester.hardware import Backend, Devices
 from sim_drivers import scenarios
+from sim_drivers.platform import SimulatedPlatform
 from sim_drivers.robot import SimRobot
 
 
@@ -21,7 +22,7 @@ def create(
 ) -> Devices:
     """The simulated robot of scene ``seed`` of ``cultivar`` (or of the hand-built
     ``scenario``, see :mod:`sim_drivers.scenarios`) as :class:`Devices`; its
-    :class:`SimRobot` (ground truth included) is in ``extra["robot"]``."""
+    :class:`SimRobot` (ground truth included) is its ``simulator``."""
     if scenario:
         robot = SimRobot.from_scene(scenarios.scenario(scenario), config, seed=seed)
         name = f"sim:scenario:{scenario}"
@@ -36,5 +37,9 @@ def create(
         clock=lambda: robot.time,
         sleep=robot.advance,
         name=name,
-        extra={"robot": robot},
+        simulator=robot,
     )
+
+
+#: The ``sim`` entry point: simulated devices; each section is the next seeded scene.
+BACKEND = Backend("sim", create, simulated=True, platform=SimulatedPlatform)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import threading
 
-from harvester.platform import Section
+from harvester.hardware import Section
 
 
 class SimulatedPlatform:

@@ -460,7 +460,7 @@ def test_routine_rejects_occluded_and_corrupted_frames() -> None:
 
 @pytest.mark.slow
 def test_cli_calibrate_writes_a_file_and_check_fails_a_wrong_one(tmp_path, capsys) -> None:
-    from harvester.cli import main
+    from harvester.app.cli import main
 
     out = tmp_path / "cal.toml"
     assert main(["calibrate", "extrinsics", "--seed", "3", "--out", str(out)]) == 0
@@ -492,7 +492,7 @@ class _Stop(Exception):
 
 
 def test_run_harvest_uses_the_calibration_file(tmp_path: Path) -> None:
-    from harvester.app import run_harvest
+    from harvester.app.compose import run_harvest
     from harvester.perception.pipeline import perceive
 
     true = _nominal_mount()
@@ -503,7 +503,7 @@ def test_run_harvest_uses_the_calibration_file(tmp_path: Path) -> None:
 
     def on_start(ctx) -> None:
         seen["tf"] = ctx.devices.camera_to_arm
-        robot = ctx.devices.extra["robot"]
+        robot = ctx.devices.simulator
         frame = robot.camera.capture()
         seen["used"] = perceive(frame, ctx.devices.camera_to_arm, ctx.config)
         seen["true"] = perceive(frame, robot.camera_to_arm, ctx.config)

@@ -6,7 +6,7 @@ import subprocess
 import sys
 import tomllib
 
-from harvester.cli import main
+from harvester.app.cli import main
 from harvester.config import Config, config_from_mapping
 
 
@@ -48,7 +48,7 @@ def test_bad_config_is_one_line_and_exit_2(tmp_path):
     f.write_text("[separation]\nr = -1\n")
     for args in (["config", "show", "--config", str(f)], ["--config", str(f), "plan"]):
         proc = subprocess.run(
-            [sys.executable, "-m", "harvester.cli", *args], capture_output=True, text=True
+            [sys.executable, "-m", "harvester.app.cli", *args], capture_output=True, text=True
         )
         assert proc.returncode == 2
         assert proc.stdout == ""

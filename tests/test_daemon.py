@@ -21,10 +21,10 @@ import pytest
 import structlog
 from cycle_fakes import Sphere, rig
 
+from harvester.app.daemon.control import ControlServer, request
+from harvester.app.daemon.sdnotify import Notifier, socket_address
 from harvester.config import Config
-from harvester.control import ControlServer, request
 from harvester.records import AttemptStore, FailureReason, Outcome
-from harvester.sdnotify import Notifier, socket_address
 from states.context import Context
 from states.machine import HarvestMachine
 from states.policies import get_policy
@@ -187,7 +187,7 @@ class DaemonProcess:
         cmd = [
             sys.executable,
             "-m",
-            "harvester.cli",
+            "harvester.app.cli",
             "--config",
             str(self.config),
             "daemon",
@@ -542,9 +542,9 @@ def test_a_fault_holds_the_daemon_until_an_explicit_reset(tmp_path, monkeypatch)
     daemon waits for 'reset', homes again and harvests section 1."""
     import io
 
-    import harvester.app as app
+    import harvester.app.compose as app
+    from harvester.app.daemon.service import Daemon
     from harvester.config import config_from_mapping
-    from harvester.daemon import Daemon
     from sim_drivers.platform import SimulatedPlatform
 
     rigs = []
@@ -591,7 +591,7 @@ def test_a_fault_holds_the_daemon_until_an_explicit_reset(tmp_path, monkeypatch)
 
 
 def test_the_control_directory_must_be_private(tmp_path):
-    from harvester.control import ControlError, secure_directory
+    from harvester.app.daemon.control import ControlError, secure_directory
 
     fresh = tmp_path / "a" / "b"
     secure_directory(fresh)
@@ -607,7 +607,7 @@ def test_the_control_directory_must_be_private(tmp_path):
 def test_only_device_free_sections_reload_between_attempts():
     import dataclasses
 
-    from harvester.daemon import live_change
+    from harvester.app.daemon.service import live_change
 
     base = Config()
     harvest = dataclasses.replace(base, harvest=dataclasses.replace(base.harvest, safe_z=0.07))
@@ -621,8 +621,8 @@ def test_only_device_free_sections_reload_between_attempts():
 def test_reload_rejects_a_learned_detector_whose_weights_do_not_load(tmp_path):
     import io
 
-    from harvester.daemon import Daemon
-    from harvester.platform import OperatorPlatform
+    from harvester.app.daemon.platform import OperatorPlatform
+    from harvester.app.daemon.service import Daemon
 
     cfg = tmp_path / "robot.toml"
     d = Daemon(Config(), OperatorPlatform(0), config_path=str(cfg), log_stream=io.StringIO())

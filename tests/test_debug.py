@@ -13,7 +13,7 @@ import numpy as np
 import pexpect
 import pytest
 
-from harvester.debug import Debugger, state_names
+from harvester.app.debug import Debugger, state_names
 from harvester.records import AttemptStore, Outcome
 from states.actions import StageAbort, StopRequested
 
@@ -35,7 +35,7 @@ def test_debug_steps_breaks_prints_saves_aborts_and_quits(tmp_path):
         sys.executable,
         [
             "-m",
-            "harvester.cli",
+            "harvester.app.cli",
             "--config",
             str(config),
             "debug",

@@ -7,15 +7,15 @@ import json
 
 import pytest
 
-from harvester.cli import main
-from harvester.config import Config
-from harvester.evaluation.harvest import (
+from harvester.app.cli import main
+from harvester.app.evaluation.harvest import (
     AttemptResult,
     aggregate,
     format_comparison,
     run_evaluation,
     to_json,
 )
+from harvester.config import Config
 
 
 def _attempt(success: bool, obstacles: dict[str, int], stage_success: dict[str, bool],

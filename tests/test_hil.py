@@ -26,13 +26,13 @@ import pytest
 import structlog
 from link_helpers import wait_for
 
-import harvester.app as app
+import harvester.app.compose as app
 from drivers.arm import SerialArm
-from drivers.backend import LockstepArm, LockstepGripper, SimulatedClock, create, create_hil
+from drivers.backend import create
 from drivers.gripper import SerialGripper
 from drivers.link import CommandRefused, SerialLink
 from drivers.protocol import NakCode, SimStep, SimTime, decode_frame, encode_frame
-from harvester.cli import main
+from harvester.app.cli import main
 from harvester.config import ArmConfig, Config, ConfigError, MotionConfig, config_from_mapping
 from harvester.hardware import (
     Arm,
@@ -44,6 +44,7 @@ from harvester.hardware import (
 )
 from harvester.records import AttemptRecord, AttemptStore
 from sim_drivers.firmware import FirmwareEmulator, IdealArm, IdealGripper, Limits
+from sim_drivers.hil import LockstepArm, LockstepGripper, SimulatedClock, create_hil
 
 ARM = ArmConfig()
 MOTION = MotionConfig()
@@ -193,7 +194,9 @@ def fake_realsense(monkeypatch: pytest.MonkeyPatch) -> type[FakeRealSense]:
 
 def test_serial_backend_opens_the_configured_port(fake_realsense: type[FakeRealSense]) -> None:
     assert "serial" in app.backend_names() and "hil" in app.backend_names()
-    assert app.load_backend("serial") is create and app.load_backend("hil") is create_hil
+    assert app.load_backend("serial").create is create
+    assert app.load_backend("hil").create is create_hil
+    assert app.load_backend("hil").simulated and not app.load_backend("serial").simulated
     with FirmwareEmulator(IdealArm(), IdealGripper(), limits=LIMITS) as emu:
         cfg = config_from_mapping(
             {"serial": {"arm_port": emu.device_path, "camera_serial": "8273"}})
@@ -341,7 +344,7 @@ def harvest(backend: str, seed: int, attempts: int, db: Path, **options: Any) ->
     finally:
         app.load_backend = load  # type: ignore[assignment]
     ctx = seen["ctx"]
-    robot = ctx.devices.extra["robot"]
+    robot = ctx.devices.simulator
     with AttemptStore(db) as store:
         records = store.attempts(summary["run_id"])
     return Harvest(summary, ctx.results, records, [ids for _, ids in robot.gripper.cut_log],

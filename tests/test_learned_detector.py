@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 import torch
 
-from harvester.cli import main
-from harvester.config import Config, ConfigError, load_config
-from harvester.evaluation.detector import (
+from harvester.app.cli import main
+from harvester.app.evaluation.detector import (
     evaluate_detector,
     frame_of,
     score_detections,
     touching,
 )
+from harvester.config import Config, ConfigError, load_config
 from harvester.perception import dataset as ds
 from harvester.perception.detector import Detection
 from harvester.perception.learned import (
@@ -293,7 +293,12 @@ def test_train_detector_reports_a_bad_folder(tmp_path, capsys) -> None:
 @pytest.mark.slow
 @pytest.mark.parametrize("cultivar", ["murano", "malling_centenary"])
 def test_learned_detector_meets_the_perception_goals(cultivar) -> None:
-    from harvester.evaluation.perception import GOALS, PERCEPTION_SEEDS, evaluate, format_reports
+    from harvester.app.evaluation.perception import (
+        GOALS,
+        PERCEPTION_SEEDS,
+        evaluate,
+        format_reports,
+    )
 
     cfg = Config()
     cfg = replace(cfg, perception=replace(cfg.perception, detector="learned"))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from harvester.evaluation.perception import GOALS, PERCEPTION_SEEDS, evaluate, format_reports
+from harvester.app.evaluation.perception import GOALS, PERCEPTION_SEEDS, evaluate, format_reports
 
 
 def test_the_seed_list_is_fixed():

@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from harvester.cli import main
+from harvester.app.cli import main
+from harvester.app.plot import block_bounds
 from harvester.perception.roi import count_blocks, layer_from_blocks
 from harvester.planning.separation import plan_separation
-from harvester.plot import block_bounds
 from harvester.records import AttemptStore, FailureReason, Outcome
 from states.align import plan_record
 
@@ -81,7 +81,7 @@ def test_plot_unknown_attempt_is_one_line(db, tmp_path):
         [
             sys.executable,
             "-m",
-            "harvester.cli",
+            "harvester.app.cli",
             "plot",
             "attempt",
             "9",

@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from harvester.cli import main
+from harvester.app.cli import main
+from harvester.app.report import compute, format_report, load
 from harvester.perception.roi import layer_from_blocks
 from harvester.records import AttemptStore, FailureReason, Outcome
-from harvester.report import compute, format_report, load
 
 ROOT = Path(__file__).resolve().parents[1]
 S, F = Outcome.SUCCESS, Outcome.FAILURE
@@ -170,7 +170,7 @@ def test_report_cli_json_and_png(db, tmp_path, capsys):
 
 def test_report_on_a_missing_database_is_one_line(tmp_path):
     proc = subprocess.run(
-        [sys.executable, "-m", "harvester.cli", "report", "--db", str(tmp_path / "none.db")],
+        [sys.executable, "-m", "harvester.app.cli", "report", "--db", str(tmp_path / "none.db")],
         capture_output=True,
         text=True,
         cwd=ROOT,
@@ -185,7 +185,7 @@ def test_report_on_a_missing_database_is_one_line(tmp_path):
 def test_stage_obstacles_count_as_the_machine_records_them():
     from types import SimpleNamespace
 
-    from harvester.report import stage_obstacles
+    from harvester.app.report import stage_obstacles
     from states.separate import obstacles
 
     rng = np.random.default_rng(8)

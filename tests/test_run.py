@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from harvester.app import backend_names, load_backend, summarise
+from harvester.app.compose import backend_names, load_backend, summarise
 from harvester.config import ConfigError
 from harvester.records import AttemptStore, FailureReason, Outcome
 from states.context import AttemptSummary
@@ -67,7 +67,7 @@ def test_run_json_on_the_simulator(tmp_path):
         [
             sys.executable,
             "-m",
-            "harvester.cli",
+            "harvester.app.cli",
             "run",
             "--seed",
             "3",

@@ -18,7 +18,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from harvester.app import run_harvest
+from harvester.app.compose import run_harvest
 from harvester.config import Config
 from harvester.planning.separation import plan_separation
 from harvester.records import AttemptRecord, AttemptStore, Outcome
@@ -58,7 +58,7 @@ def harvest(
 
     def on_enter(state: str, ctx: Any) -> None:
         states.append(state)
-        robot = ctx.devices.extra["robot"]
+        robot = ctx.devices.simulator
         holder["robot"] = robot
         if hook is not None:
             hook(state, ctx, robot, holder)

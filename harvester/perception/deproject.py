@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from harvester.errors import FrameError
 from harvester.geometry import Transform
 from harvester.hardware import CameraIntrinsics
 
-
-class FrameError(ValueError):
-    """A frame that cannot be used (sizes that disagree, wrong types); names the problem."""
+__all__ = [
+    "FrameError", "check_depth", "deproject", "deproject_to", "project", "valid_depth",
+]
 
 
 def check_depth(depth: np.ndarray, intrinsics: CameraIntrinsics) -> np.ndarray:

@@ -26,6 +26,7 @@ import numpy as np
 
 from harvester.config import SeparationParams
 from harvester.perception.roi import block_index, occupied_blocks
+from harvester.stages import Stage
 
 __all__ = [
     "BLOCK_VECTORS",
@@ -330,7 +331,6 @@ def drag(
 # The whole plan in the arm frame
 # --------------------------------------------------------------------------------------
 
-Stage = Literal["bottom", "central", "top"]
 
 
 @dataclass(frozen=True, eq=False)

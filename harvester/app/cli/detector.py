@@ -65,7 +65,7 @@ def _command(args: argparse.Namespace) -> str:
 def _train(args: argparse.Namespace, config: Config) -> int:
     import torch
 
-    from harvester.evaluation.detector import evaluate_detector, format_comparison
+    from harvester.app.evaluation.detector import evaluate_detector, format_comparison
     from harvester.perception import dataset as ds
     from harvester.perception.learned import LearnedDetector, ModelMeta, pick_device, save_weights
     from harvester.perception.training import TrainParams, train
@@ -137,7 +137,7 @@ def _sim_dataset(args: argparse.Namespace, config: Config) -> int:
 
 
 def _sim_detectors(args: argparse.Namespace, config: Config) -> int:
-    from harvester.evaluation.detector import evaluate_detector, format_comparison
+    from harvester.app.evaluation.detector import evaluate_detector, format_comparison
     from harvester.perception.learned import LearnedDetector
     from harvester.perception.pipeline import make_detector
     from sim_drivers import dataset as simds

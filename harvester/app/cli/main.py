@@ -123,7 +123,7 @@ def _config_show(args: argparse.Namespace, config: Config) -> int:
 def _run(args: argparse.Namespace, config: Config) -> int:
     import json
 
-    from harvester.app import format_summary, run_harvest
+    from harvester.app.compose import format_summary, run_harvest
     from harvester.logs import configure_logging
 
     configure_logging(config.logging.format, config.logging.level, sys.stderr)
@@ -175,7 +175,7 @@ def _sim_show(args: argparse.Namespace, config: Config) -> int:
 
 
 def _sim_accuracy(args: argparse.Namespace, config: Config) -> int:
-    from harvester.evaluation.perception import PERCEPTION_SEEDS, evaluate, format_reports
+    from harvester.app.evaluation.perception import PERCEPTION_SEEDS, evaluate, format_reports
 
     seeds = PERCEPTION_SEEDS[: args.frames]
     reports = [evaluate(c, seeds, config) for c in args.cultivar]
@@ -197,7 +197,7 @@ def _evaluate(args: argparse.Namespace, config: Config) -> int:
     import json
     from pathlib import Path
 
-    from harvester.evaluation.harvest import (
+    from harvester.app.evaluation.harvest import (
         aggregate,
         default_workers,
         draw_comparison,
@@ -244,9 +244,11 @@ def _diagram(args: argparse.Namespace, config: Config) -> int:
 def _operations(sub: argparse._SubParsersAction) -> None:
     """``daemon``, ``control``, ``debug``, ``report`` and ``plot``: each module adds its own
     subcommands (harvester/daemon.py, debug.py, report.py, plot.py)."""
-    from harvester import cli_calibrate, cli_detector, daemon, debug, plot, report
+    from harvester.app import debug, plot, report
+    from harvester.app.cli import calibrate, detector
+    from harvester.app.daemon import service
 
-    for module in (daemon, debug, report, plot, cli_calibrate, cli_detector):
+    for module in (service, debug, report, plot, calibrate, detector):
         module.add_subcommands(sub)
 
 
@@ -329,7 +331,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p_acc.add_argument("--frames", type=int, default=50, help="frames per cultivar (max 50)")
     p_acc.set_defaults(func=_sim_accuracy)
-    from harvester.cli_detector import add_sim_subcommands
+    from harvester.app.cli.detector import add_sim_subcommands
 
     add_sim_subcommands(sim_sub)
     p_fw = sim_sub.add_parser(

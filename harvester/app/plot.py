@@ -81,7 +81,7 @@ def draw(
     """Draw the picture to a PNG: the target ``box`` ``(lo, hi)``, its occupied blocks,
     the gripper path (``start``, if given, then the ``waypoints``), and optionally a second
     path (the debug mode's pending motion)."""
-    from harvester.charts import png_figure
+    from harvester.app.charts import png_figure
 
     with png_figure(path, (11, 5.2)) as fig:  # selects the headless backend
         import matplotlib.pyplot as plt

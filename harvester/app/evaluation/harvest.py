@@ -25,8 +25,9 @@ from typing import Any
 import numpy as np
 
 from harvester.config import Config
+from harvester.stages import SEPARATION_STAGES
 
-STAGES = ("bottom", "central", "top")
+STAGES = SEPARATION_STAGES
 
 #: Published field figures (Xiong, Ge, From 2020, sec. 3.3.2): success rates in percent;
 #: ``None`` where the paper gives the figure only as a bar in Fig. 12.
@@ -69,7 +70,7 @@ def _run_scene(job: SceneJob) -> list[AttemptResult]:
     """One harvest (in a worker process); its attempts, scored."""
     import sys
 
-    from harvester.app import run_harvest
+    from harvester.app.compose import run_harvest
     from harvester.logs import configure_logging
     from harvester.records import AttemptStore, Outcome
 
@@ -83,7 +84,7 @@ def _run_scene(job: SceneJob) -> list[AttemptResult]:
             damage[current.pop("record")] = len(robot.truth.damaged(current.pop("target")))
 
     def on_enter(state: str, ctx: Any) -> None:
-        robot = ctx.devices.extra["robot"]
+        robot = ctx.devices.simulator
         if state == "align" and ctx.attempt is not None:
             close_attempt(robot)
             pos = robot.truth.berry_positions()
@@ -279,7 +280,7 @@ def default_workers() -> int:
 def draw_comparison(cultivar: str, figures: dict[str, dict[str, Any]], path: str | Path) -> Path:
     """Success rates per stage and whole process, policy by policy, beside the paper's
     field figures where it gives them (hatched), like its Fig. 12 (PNG)."""
-    from harvester.charts import png_figure
+    from harvester.app.charts import png_figure
 
     groups = (*STAGES, "whole")
     labels = ["bottom layer", "central layers", "top layer", "whole process"]

@@ -2,7 +2,7 @@
 
 It harvests plant sections one after another: harvest the section (one
 :func:`harvester.app.run_harvest`, one run in the database), park the arm, ask the
-:class:`~harvester.platform.Platform` for the next section and wait until it has arrived.
+:class:`~harvester.app.daemon.platform.Platform` for the next section and wait until it has arrived.
 
 * Logs: structured JSON lines on stdout (``logging.format`` ``auto`` is JSON when stdout
   is not a terminal, as under systemd).
@@ -20,10 +20,10 @@ It harvests plant sections one after another: harvest the section (one
   section from the configuration).
 * systemd: ``READY=1`` once serving, ``STATUS=...`` as it goes, ``RELOADING=1`` around a
   reload, ``STOPPING=1`` on a stop, and ``WATCHDOG=1`` at half ``WATCHDOG_USEC`` while the
-  harvest loop shows signs of life (see :mod:`harvester.sdnotify`).
+  harvest loop shows signs of life (see :mod:`harvester.app.daemon.sdnotify`).
 * Start-up: the database is opened and checked, attempts a crash or a power loss left
   ``in_progress`` are marked ``interrupted``, and the arm is homed before any other motion.
-* Control: a Unix socket (JSON lines; :mod:`harvester.control`) with ``status``,
+* Control: a Unix socket (JSON lines; :mod:`harvester.app.daemon.control`) with ``status``,
   ``pause`` (hold at the next state entry or motion, the arm at rest), ``resume``,
   ``stop``, ``next`` (an operator-moved platform has arrived) and ``reset``.
 * A fault (an e-stop, a driver fault) ends the section without parking; the daemon then
@@ -49,19 +49,15 @@ from typing import IO, Any
 
 import numpy as np
 
+from harvester.app.daemon.control import ControlError, ControlServer
+from harvester.app.daemon.platform import Platform, Section
+from harvester.app.daemon.sdnotify import Notifier
 from harvester.config import Config, ConfigError, config_to_toml, load_config
-from harvester.control import ControlError, ControlServer
 from harvester.hardware import HardwareError
 from harvester.logs import configure_logging, get_logger
-from harvester.platform import Platform, Section
 from harvester.records import AttemptStore, RecordsError
-from harvester.sdnotify import Notifier
 
 COMMANDS = ("status", "pause", "resume", "stop", "next", "reset")
-
-#: Backends whose plant sections are simulated scenes: the simulated platform serves them
-#: (the others wait for the operator's ``next``).
-SIMULATED_SECTIONS = ("sim", "hil")
 
 #: Configuration sections no device depends on (the backend builds the devices of a
 #: section from the others): a reload that changes only these applies between attempts,
@@ -119,7 +115,7 @@ class Daemon:
         self.control_path = None if control_path is None else Path(control_path)
         self.notifier = notifier or Notifier()
         self.log_stream = log_stream or sys.stdout
-        self.log = get_logger("harvester.daemon")
+        self.log = get_logger("harvester.app.daemon.service")
 
         self.stop = threading.Event()  # the stop request, shared with every run's context
         self._running = threading.Event()  # cleared while paused
@@ -256,7 +252,7 @@ class Daemon:
         return True
 
     def _harvest(self, section: Section, store: AttemptStore) -> dict[str, Any]:
-        from harvester.app import run_harvest  # the composition root builds the devices
+        from harvester.app.compose import run_harvest  # the composition root builds the devices
 
         config = self.config
         self._set(phase="harvesting", section=section.index)
@@ -606,8 +602,9 @@ def add_subcommands(sub: Any) -> None:
 
 
 def _daemon_command(args: Any, config: Config) -> int:
-    from harvester.control import default_socket_path
-    from harvester.platform import OperatorPlatform
+    from harvester.app.compose import load_backend
+    from harvester.app.daemon.control import default_socket_path
+    from harvester.app.daemon.platform import OperatorPlatform
 
     if args.sections is not None and args.sections < 0:
         raise ValueError(f"--sections: must be >= 0 (got {args.sections})")
@@ -615,10 +612,10 @@ def _daemon_command(args: Any, config: Config) -> int:
         raise ValueError(f"--travel-s: must be >= 0 (got {args.travel_s})")
     backend = args.backend or config.backend.name
     platform: Platform
-    if backend in SIMULATED_SECTIONS:
-        from sim_drivers.platform import SimulatedPlatform
-
-        platform = SimulatedPlatform(args.seed, args.cultivar, args.sections, args.travel_s)
+    make_platform = load_backend(backend).platform  # the backend's own, or the operator
+    if make_platform is not None:
+        platform = make_platform(first_seed=args.seed, cultivar=args.cultivar,
+                                 sections=args.sections, travel_s=args.travel_s)
     else:
         platform = OperatorPlatform(args.sections)
     control = None if args.no_control else (args.control or default_socket_path())
@@ -638,7 +635,7 @@ def _daemon_command(args: Any, config: Config) -> int:
 def _control_command(args: Any, config: Config) -> int:
     import json
 
-    from harvester.control import default_socket_path, request
+    from harvester.app.daemon.control import default_socket_path, request
 
     path = args.socket or default_socket_path()
     try:

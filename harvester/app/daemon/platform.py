@@ -2,7 +2,8 @@
 
 The daemon harvests one plant section, parks the arm, asks the platform for the next
 section and waits until the platform reports that it has arrived there. A platform is a
-small Protocol; the simulated one (``sim_drivers.platform``) gives the next seeded scene.
+small Protocol (``harvester.hardware.Platform``); a backend declares its own (the
+simulated one, ``sim_drivers.platform``, gives the next seeded scene).
 Until a real platform driver exists, :class:`OperatorPlatform` lets the operator say
 "moved" through the daemon's control socket (command ``next``).
 """
@@ -10,30 +11,10 @@ Until a real platform driver exists, :class:`OperatorPlatform` lets the operator
 from __future__ import annotations
 
 import threading
-from collections.abc import Mapping
-from dataclasses import dataclass, field
-from typing import Any, Protocol, runtime_checkable
 
+from harvester.hardware import Platform, Section
 
-@dataclass(frozen=True)
-class Section:
-    """One plant section in front of the robot. ``options`` are the backend options to
-    build the devices for it with (the simulator's scene seed and cultivar)."""
-
-    index: int
-    name: str
-    options: Mapping[str, Any] = field(default_factory=dict)
-
-
-@runtime_checkable
-class Platform(Protocol):
-    def next_section(self, stop: threading.Event) -> Section | None:
-        """Move to the next section (the first call: the one the robot stands at) and
-        block until the platform has arrived; ``None`` at the end of the row or once
-        ``stop`` is set."""
-
-    def close(self) -> None:
-        """Release the platform."""
+__all__ = ["OperatorPlatform", "Platform", "Section"]
 
 
 class OperatorPlatform:

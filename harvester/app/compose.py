@@ -19,27 +19,33 @@ from typing import Any
 import numpy as np
 
 from harvester.config import Config, ConfigError
-from harvester.hardware import Devices
+from harvester.hardware import Backend, Devices
 from harvester.logs import get_logger
 from harvester.records import AttemptStore, Outcome
+from harvester.stages import SEPARATION_STAGES
 from states.context import AttemptSummary, Context
 from states.machine import HarvestMachine
 from states.policies import get_policy
 
 #: Version of the ``harvester run --json`` summary (bump on any incompatible change).
 SUMMARY_SCHEMA = 1
-STAGE_NAMES = ("bottom", "central", "top")
 
 
 def backend_names() -> list[str]:
     return sorted(ep.name for ep in importlib.metadata.entry_points(group="harvester.backends"))
 
 
-def load_backend(name: str) -> Callable[..., Devices]:
-    """The backend factory registered under ``name``."""
+def load_backend(name: str) -> Backend:
+    """The backend registered under ``name`` (a plain ``create`` function registered by
+    a third party is wrapped as a :class:`Backend` of real hardware)."""
     for ep in importlib.metadata.entry_points(group="harvester.backends"):
         if ep.name == name:
-            return ep.load()
+            obj = ep.load()
+            if isinstance(obj, Backend):
+                return obj
+            if callable(obj):
+                return Backend(name, obj, simulated=False)
+            raise ConfigError("backend.name", None, f"entry point {name!r} is not a backend")
     raise ConfigError(
         "backend.name", None, f"unknown backend {name!r} (installed: {', '.join(backend_names())})"
     )
@@ -50,7 +56,7 @@ def summarise(results: list[AttemptSummary]) -> dict[str, Any]:
     n = len(results)
     ok = sum(r.success for r in results)
     stages = {}
-    for stage in STAGE_NAMES:
+    for stage in SEPARATION_STAGES:
         with_obstacles = [r for r in results if r.obstacles.get(stage, 0) > 0]
         stages[stage] = {
             "attempts": len(with_obstacles),

@@ -31,11 +31,11 @@ from typing import Any
 import numpy as np
 
 from harvester.records import AttemptRecord, AttemptStore, FailureReason, Outcome, RecordsError
+from harvester.stages import FAILURE_STAGES, SEPARATION_STAGES
 
 #: Version of the ``harvester report --json`` object.
 REPORT_SCHEMA = 1
-STAGES = ("bottom", "central", "top")
-FAILURE_STAGES = ("before", "bottom", "central", "top", "whole")
+STAGES = SEPARATION_STAGES
 STAGE_TITLES = {
     "before": "before manipulation",
     "bottom": "bottom layer",
@@ -231,7 +231,7 @@ def format_report(rep: dict[str, Any], title: str = "harvest report") -> str:
 
 def draw_success_rates(rep: dict[str, Any], path: str | Path, title: str | None = None) -> Path:
     """The success rates as a bar chart (PNG), like the paper's Fig. 12."""
-    from harvester.charts import png_figure
+    from harvester.app.charts import png_figure
 
     stages = (*STAGES, "whole")
     labels = ["bottom layer", "central layers", "top layer", "whole process"]

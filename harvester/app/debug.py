@@ -298,7 +298,7 @@ class Debugger:
         self._say("\n".join(lines))
 
     def _show_summary(self) -> None:
-        from harvester.app import format_summary
+        from harvester.app.compose import format_summary
 
         s = self.summary or {}
         self._say(f"---- run finished: final state {s.get('final_state')} ----")
@@ -352,7 +352,7 @@ class Debugger:
         return "\n".join(lines)
 
     def _save(self, arg: str) -> None:
-        from harvester.plot import draw
+        from harvester.app.plot import draw
 
         ctx = self.ctx
         self.pictures += 1
@@ -443,7 +443,7 @@ def add_subcommands(sub: Any) -> None:
 
 
 def _debug_command(args: Any, config: Any) -> int:
-    from harvester.app import run_harvest
+    from harvester.app.compose import load_backend, run_harvest
     from harvester.logs import configure_logging
 
     try:
@@ -452,7 +452,7 @@ def _debug_command(args: Any, config: Any) -> int:
         pass
     configure_logging(config.logging.format, config.logging.level, sys.stderr)
     backend = args.backend or config.backend.name
-    dbg = Debugger(hardware=backend != "sim", picture_dir=args.pictures)
+    dbg = Debugger(hardware=not load_backend(backend).simulated, picture_dir=args.pictures)
     print(
         f"harvester debug on {backend}"
         + (" (real hardware: every motion waits for 'go')" if dbg.hardware else "")

@@ -7,7 +7,7 @@ peer's user id is checked as well (``SO_PEERCRED``: the daemon's own user or roo
 Each request is one JSON object on one line, ``{"cmd": "status"}``; each answer one JSON
 object on one line, ``{"ok": true, ...}`` or ``{"ok": false, "error": "..."}``. A
 connection may carry several requests. The commands are the daemon's (``status``,
-``pause``, ``resume``, ``stop``, ``next``); see :mod:`harvester.daemon`.
+``pause``, ``resume``, ``stop``, ``next``); see :mod:`harvester.app.daemon.service`.
 """
 
 from __future__ import annotations

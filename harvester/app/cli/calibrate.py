@@ -26,18 +26,16 @@ def _progress(text: str) -> None:
 
 
 def _devices(args: argparse.Namespace, config: Config) -> Devices:
-    from harvester.app import load_backend
+    from harvester.app.compose import load_backend
 
     name = args.backend or config.backend.name
     options: dict[str, object] = {"seed": args.seed, "cultivar": args.cultivar}
     if getattr(args, "port", None):
         options["port"] = args.port
     devices = load_backend(name)(config, **options)
-    robot = devices.extra.get("robot")
-    mount = getattr(robot, "mount_marker", None)
-    if mount is not None:  # the simulator: put the marker in the gripper
+    if devices.simulator is not None:  # the simulator: put the marker in the gripper
         c = config.calibration
-        mount(c.marker_diameter, c.marker_offset)
+        devices.simulator.mount_marker(c.marker_diameter, c.marker_offset)
         _progress(f"simulated marker mounted: {1000 * c.marker_diameter:.0f} mm ball at "
                   f"{[round(1000 * v) for v in c.marker_offset]} mm from the tool point")
     return devices
@@ -69,9 +67,8 @@ def _extrinsics(args: argparse.Namespace, config: Config) -> int:
     print(f"  translation {_mm(t.translation)} mm")
     print(f"  residual RMS {1000 * result.rms:.3f} mm, worst {1000 * result.worst:.3f} mm "
           f"(pose {result.worst_pose + 1}); tolerance {1000 * result.tolerance:.2f} mm")
-    robot = devices.extra.get("robot")
-    true = getattr(robot, "camera_to_arm", None)
-    if true is not None and devices.name.startswith("sim"):
+    if devices.simulator is not None:
+        true = devices.simulator.camera_to_arm
         err = np.linalg.norm(t.translation - true.translation)
         ang = np.degrees(rotation_angle(t.rotation.T @ true.rotation))
         print(f"  against the simulator's true transform: {1000 * err:.3f} mm, {ang:.4f} deg")

@@ -1,0 +1,1 @@
+"""The application layer: the only place that composes states, drivers and the simulator."""
