@@ -248,7 +248,7 @@ class _Mover:
         if not result.completed:
             raise CalibrationFailed(
                 f"the move to {np.round(point, 4).tolist()} stopped: "
-                f"{result.source} {result.reason or ''}".strip())
+                f"{result.source.value} {result.reason or ''}".strip())
 
 
 def _observe(mover: _Mover, devices: Devices, c: CalibrationConfig, tools: np.ndarray,

@@ -1,11 +1,14 @@
 """The real arm driver: a :class:`harvester.hardware.Arm` over a :class:`SerialLink`.
 
 Commands (enable, disable, home, stop, e-stop) are acknowledged requests; setpoints are
-streamed without acknowledgement. The driver refuses (``ValueError``) any setpoint outside
-the configured joint, velocity or acceleration limits *before* it is encoded, and rounds
-what it sends to float32 towards the inside of the limits, so nothing outside the limits
-ever reaches the firmware. ``read_state`` returns the latest JOINT_STATE telemetry and
-raises :class:`~drivers.link.LinkTimeout` when it is older than ``telemetry_timeout``.
+streamed without acknowledgement. The driver refuses (:class:`SetpointRefused`, a
+``HardwareError``) any setpoint that is not finite or lies outside the configured joint,
+velocity or acceleration limits *before* it is encoded, and rounds what it sends to float32
+towards the inside of the limits, so nothing outside the limits ever reaches the firmware.
+``read_state`` returns the latest JOINT_STATE telemetry; it raises
+:class:`~drivers.link.LinkTimeout` when that is older than ``telemetry_timeout`` and
+:class:`~harvester.hardware.DeviceFault` when it is not finite (no working device sends
+NaN or infinity: the controller goes to its fault state, as for any ``HardwareError``).
 """
 
 from __future__ import annotations
@@ -23,15 +26,22 @@ from drivers.protocol import (
     JointStateMsg,
     Setpoint,
     Stop,
+    non_finite,
 )
 from harvester.config import ArmConfig, MotionConfig
-from harvester.hardware import DeviceFault, EmergencyStop, JointState
+from harvester.hardware import DeviceFault, EmergencyStop, HardwareError, JointState
 from harvester.logs import get_logger
 
 log = get_logger(__name__)
 
 JOINT_NAMES = ("q1", "q2", "q3")
 JOINT_UNITS = ("rad", "rad", "m")
+
+
+class SetpointRefused(HardwareError):
+    """The driver refused a setpoint (wrong shape, not finite, outside the limits) and sent
+    nothing; the message names the joint, the value and the limit. A ``HardwareError``, so
+    the executor's stop path handles it like any other broken stream."""
 
 
 def _inward_f32(x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -92,8 +102,9 @@ class SerialArm:
     def read_state(self) -> JointState:
         """The latest joint state; ``timestamp`` is the host receive time (monotonic).
 
-        Raises ``LinkClosed`` while disconnected and ``LinkTimeout`` when no telemetry
-        arrived for ``telemetry_timeout`` seconds.
+        Raises ``LinkClosed`` while disconnected, ``LinkTimeout`` when no telemetry
+        arrived for ``telemetry_timeout`` seconds, and ``DeviceFault`` naming the joint
+        when the position or velocity telemetry is not finite.
         """
         if not self.link.connected:
             raise LinkClosed(f"arm: serial link to {self.link.url!r} is disconnected")
@@ -106,9 +117,15 @@ class SerialArm:
             raise LinkTimeout(
                 f"arm: joint state is {age:.3f} s old (limit {self.telemetry_timeout} s)"
             )
+        position = np.array(msg.position, dtype=float)
+        velocity = np.array(msg.velocity, dtype=float)
+        bad = non_finite([("position", position, JOINT_NAMES),
+                          ("velocity", velocity, JOINT_NAMES)])
+        if bad is not None:
+            raise DeviceFault(f"arm: non-finite joint telemetry: {bad}")
         return JointState(
-            position=np.array(msg.position, dtype=float),
-            velocity=np.array(msg.velocity, dtype=float),
+            position=position,
+            velocity=velocity,
             timestamp=received, enabled=msg.enabled, homed=msg.homed,
             fault=msg.fault or None, estop=msg.estop,
         )
@@ -118,9 +135,10 @@ class SerialArm:
     ) -> None:
         """Check one setpoint against the limits and stream it.
 
-        Raises ``ValueError`` naming the joint, value and limit for a setpoint outside the
-        limits (nothing is sent), ``EmergencyStop`` / ``DeviceFault`` when the latest
-        telemetry shows them, ``LinkClosed`` when disconnected.
+        Raises :class:`SetpointRefused` naming the joint, value and limit for a setpoint
+        that is not finite or outside the limits (nothing is sent), ``EmergencyStop`` /
+        ``DeviceFault`` when the latest telemetry shows them, ``LinkClosed`` when
+        disconnected.
         """
         p, v, a = self.check_setpoint(position, velocity, acceleration)
         item = self.link.latest(JointStateMsg)
@@ -138,31 +156,32 @@ class SerialArm:
     def check_setpoint(
         self, position: np.ndarray, velocity: np.ndarray, acceleration: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The setpoint as float32-exact arrays inside the limits, or ``ValueError``."""
+        """The setpoint as float32-exact arrays inside the limits, or
+        :class:`SetpointRefused`."""
         arrays = []
         for name, value in (("position", position), ("velocity", velocity),
                             ("acceleration", acceleration)):
             arr = np.asarray(value, dtype=float)
             if arr.shape != (3,):
-                raise ValueError(f"setpoint {name} must have shape (3,), got {arr.shape}")
+                raise SetpointRefused(f"setpoint {name} must have shape (3,), got {arr.shape}")
             if not np.all(np.isfinite(arr)):
-                raise ValueError(f"setpoint {name} is not finite: {arr.tolist()}")
+                raise SetpointRefused(f"setpoint {name} is not finite: {arr.tolist()}")
             arrays.append(arr)
         p, v, a = arrays
         for i in range(3):
             n, u = JOINT_NAMES[i], JOINT_UNITS[i]
             if not self.lo[i] <= p[i] <= self.hi[i]:
-                raise ValueError(
+                raise SetpointRefused(
                     f"setpoint position {n} = {p[i]:.6g} {u} is outside the joint limits "
                     f"[{self.lo[i]:g}, {self.hi[i]:g}] {u}"
                 )
             if abs(v[i]) > self.vmax[i]:
-                raise ValueError(
+                raise SetpointRefused(
                     f"setpoint velocity {n} = {v[i]:.6g} {u}/s exceeds the limit "
                     f"{self.vmax[i]:g} {u}/s"
                 )
             if abs(a[i]) > self.amax[i]:
-                raise ValueError(
+                raise SetpointRefused(
                     f"setpoint acceleration {n} = {a[i]:.6g} {u}/s^2 exceeds the limit "
                     f"{self.amax[i]:g} {u}/s^2"
                 )

@@ -1,6 +1,8 @@
 """The real gripper driver: a :class:`harvester.hardware.Gripper` over a
 :class:`SerialLink`. ``open`` / ``close`` / ``cut`` are acknowledged commands (they return
-once the controller has started the motion); ``read`` returns the latest GRIPPER_STATE."""
+once the controller has started the motion); ``read`` returns the latest GRIPPER_STATE, and
+raises :class:`~harvester.hardware.DeviceFault` when any of its numbers (IR readings, berry
+offset, finger opening) is not finite, as the arm driver does for joint telemetry."""
 
 from __future__ import annotations
 
@@ -16,9 +18,10 @@ from drivers.protocol import (
     GripperCut,
     GripperOpen,
     GripperStateMsg,
+    non_finite,
 )
 from harvester.config import GripperConfig
-from harvester.hardware import CutterState, GripperReading
+from harvester.hardware import CutterState, DeviceFault, GripperReading
 
 
 class SerialGripper:
@@ -49,7 +52,8 @@ class SerialGripper:
         """The latest reading; ``timestamp`` is the host receive time (monotonic).
 
         Raises ``LinkClosed`` while disconnected, ``LinkTimeout`` when the latest reading
-        is older than ``telemetry_timeout`` seconds.
+        is older than ``telemetry_timeout`` seconds, ``DeviceFault`` naming the field when
+        a number in it is not finite (checked whether or not a berry is present).
         """
         if not self.link.connected:
             raise LinkClosed(f"gripper: serial link to {self.link.url!r} is disconnected")
@@ -62,12 +66,19 @@ class SerialGripper:
             raise LinkTimeout(
                 f"gripper: sensor reading is {age:.3f} s old (limit {self.telemetry_timeout} s)"
             )
+        ir = np.array(msg.ir, dtype=float)
+        offset = np.array(msg.berry_offset, dtype=float)
+        opening = float(msg.finger_opening)
+        bad = non_finite([("ir", ir, ("1", "2", "3")), ("berry_offset", offset, ("x", "y")),
+                          ("finger_opening", opening, ())])
+        if bad is not None:
+            raise DeviceFault(f"gripper: non-finite telemetry: {bad}")
         present = bool(msg.flags & STATE_BERRY)
         return GripperReading(
-            ir=np.array(msg.ir, dtype=float),
+            ir=ir,
             berry_present=present,
-            berry_offset=np.array(msg.berry_offset, dtype=float) if present else np.zeros(2),
-            finger_opening=float(msg.finger_opening),
+            berry_offset=offset if present else np.zeros(2),
+            finger_opening=opening,
             cutter=CutterState(CUTTER_NAMES[msg.cutter]),
             timestamp=received,
             fault=msg.fault or None,
@@ -83,3 +94,4 @@ class SerialGripper:
                 if self.link.clock() >= deadline:
                     raise
                 time.sleep(0.005)
+

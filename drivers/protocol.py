@@ -212,6 +212,23 @@ def _untext(data: bytes, offset: int) -> str:
         raise FrameError("payload", "text is not ASCII") from None
 
 
+def non_finite(
+    fields: Iterable[tuple[str, float | Iterable[float], tuple[str, ...]]],
+) -> str | None:
+    """The first telemetry value that is not finite, as ``"<field> <element> = <value>"``,
+    or ``None``. ``fields`` are ``(name, values, element names)``; an empty tuple of
+    element names means a scalar. No working device sends NaN or infinity: the drivers
+    report such telemetry as a device fault (``docs/protocol.md``)."""
+    for name, values, elements in fields:
+        arr = np.atleast_1d(np.asarray(values, dtype=float))
+        bad = ~np.isfinite(arr)
+        if bad.any():
+            i = int(np.argmax(bad))
+            element = f" {elements[i]}" if elements else ""
+            return f"{name}{element} = {arr[i]}"
+    return None
+
+
 def _f32(values: np.ndarray | Iterable[float], n: int) -> tuple[float, ...]:
     arr = np.asarray(values, dtype=np.float64).reshape(-1)
     if arr.shape != (n,):

@@ -1,9 +1,11 @@
 """What the stages do with the hardware: straight moves with monitors, sensor waits.
 
-A stage that cannot go on raises :class:`StageAbort` with a named reason; a device fault or
-an e-stop surfaces as :class:`~harvester.hardware.DeviceFault` /
-:class:`~harvester.hardware.EmergencyStop`. The machine turns the first into ``abort`` and
-the others into ``fault``.
+A stage that cannot go on raises :class:`StageAbort` with a named reason (an
+:class:`~harvester.errors.AttemptError`, like the perception's
+:class:`~harvester.errors.FrameError`); a device fault or an e-stop surfaces as
+:class:`~harvester.hardware.DeviceFault` / :class:`~harvester.hardware.EmergencyStop`. The
+machine turns the first into ``abort`` (:func:`abort_reason` names it) and the others into
+``fault``.
 """
 
 from __future__ import annotations
@@ -12,20 +14,35 @@ from collections.abc import Callable
 
 import numpy as np
 
+from harvester.errors import AttemptError, FrameError
 from harvester.hardware import DeviceFault, EmergencyStop, GripperReading
-from harvester.motion.executor import CycleInfo, ExecutionResult, Monitor
+from harvester.motion.executor import CycleInfo, ExecutionResult, Monitor, StopSource
 from harvester.motion.scara import UnreachableError
 from harvester.records import FailureReason
 from states.context import Context
 
 
-class StageAbort(Exception):
+class StageAbort(AttemptError):
     """The attempt cannot go on; the arm is at rest (the executor braked)."""
 
     def __init__(self, reason: FailureReason, message: str) -> None:
         super().__init__(message)
         self.reason = reason
         self.message = message
+
+
+def abort_reason(exc: AttemptError) -> FailureReason:
+    """The recorded reason of an attempt ``exc`` ends: a :class:`StageAbort`'s own, a bad
+    frame's ``bad_frame``; an attempt error that names none is a ``controller_error``."""
+    if isinstance(exc, StageAbort):
+        return exc.reason
+    if isinstance(exc, FrameError):
+        return FailureReason.BAD_FRAME
+    return FailureReason.CONTROLLER_ERROR
+
+
+#: The executor's stop sources that mean the arm (or its driver) failed.
+_DEVICE_FAULTS = (StopSource.FAULT, StopSource.HARDWARE_ERROR, StopSource.SETPOINT_REFUSED)
 
 
 #: The monitor reason with which a requested stop (``Context.stop_requested``) brakes.
@@ -74,12 +91,12 @@ def move_through(
     result = ctx.executor.execute(trajectory, stoppable(ctx, monitor))
     if result.completed:
         return result
-    if result.source == "monitor" and result.reason == STOP_REASON:
+    if result.source is StopSource.MONITOR and result.reason == STOP_REASON:
         raise StopRequested("stop requested: braked during the motion")
-    if result.source == "estop":
+    if result.source is StopSource.ESTOP:
         raise EmergencyStop(result.reason or "emergency stop")
-    if result.source in ("fault", "hardware_error"):
-        raise DeviceFault(result.reason or result.source)
+    if result.source in _DEVICE_FAULTS:
+        raise DeviceFault(result.reason or result.source.value)
     reason_text = result.reason or "monitor"
     try:
         reason = FailureReason(reason_text)

@@ -66,6 +66,9 @@ class Context:
     attempt: Attempt | None = None
     failure: tuple[FailureReason, str, str] | None = None  # reason, stage, message
     fault: str | None = None
+    #: The recorded reason of the fault when the machine knows it better than ``fault``'s
+    #: text tells (``controller_error`` for an unexpected exception).
+    fault_reason: FailureReason | None = None
     history: list[str] = field(default_factory=list)
     results: list[AttemptSummary] = field(default_factory=list)
     candidates: list[Target] = field(default_factory=list)

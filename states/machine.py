@@ -1,15 +1,28 @@
 """The harvest cycle as one hierarchical state machine (``transitions``).
 
-This module is the single place that decides what happens next: :data:`STATES` and
-:data:`TRANSITIONS` are the whole table. Each state's work is one function in its own
-module (``states/<stage>.py``); it returns the name of the trigger to fire, raises
-:class:`~states.actions.StageAbort` (-> ``abort``) or a hardware error (-> ``fault``).
+This module is the single place that decides what happens next: :data:`STATES`,
+:data:`TAGS` and :data:`TRANSITIONS` are the whole table. Each state's work is one function
+in its own module (``states/<stage>.py``); it returns the name of the trigger to fire.
 
     idle -> detect -> align -> separate(bottom_push -> upward_zigzag [-> drag]) -> cut
          -> retreat -> detect ...  (no target left: done)
     abort (from align, separate, cut, retreat) -> detect;  any -> fault -> reset -> idle
     a requested stop (``Context.stop_requested``, from any running state) -> interrupted
          -> done
+
+Nothing a state's work raises leaves the machine (``harvester.errors``):
+
+* an :class:`~harvester.errors.AttemptError` (a :class:`~states.actions.StageAbort`, a
+  :class:`~harvester.errors.FrameError`) aborts the attempt: ``abort`` retreats and records
+  the reason (:func:`~states.actions.abort_reason`: the stage's own, ``bad_frame``). Outside
+  an attempt (a bad frame in ``detect``, a retreat that fails in ``abort``) there is
+  nothing to abort: ``fault``;
+* a :class:`~harvester.hardware.HardwareError` (device fault, e-stop) goes to ``fault``;
+* any other exception is a bug: it is logged with its traceback (``controller_error``) and
+  goes to ``fault``, which stops the arm and records the attempt in progress as
+  ``controller_error``. The same holds for a trigger the current state does not have.
+
+Only what is not an ``Exception`` (``KeyboardInterrupt``, ``SystemExit``) passes through.
 """
 
 from __future__ import annotations
@@ -18,15 +31,19 @@ from collections.abc import Callable
 
 from transitions.extensions import HierarchicalMachine
 from transitions.extensions.nesting import NestedState
+from transitions.extensions.states import Tags
 
+from harvester.errors import AttemptError
 from harvester.hardware import HardwareError
 from harvester.records import FailureReason
 from states import abort, align, cut, detect, fault, idle, interrupted, retreat, separate
-from states.actions import StageAbort, StopRequested
+from states.actions import StopRequested, abort_reason
 from states.context import Context
 
 
-class _State(NestedState):
+class _State(Tags, NestedState):
+    """A nested state with tags (``state.tags``); a parent's tags hold for its children."""
+
     separator = "."  # state names contain underscores
 
 
@@ -51,8 +68,37 @@ STATES: list = [
     "interrupted",
 ]
 
-_ATTEMPT = ["align", "separate", "cut", "retreat"]
-_RUNNING = ["idle", "detect", *_ATTEMPT, "abort"]
+#: The tags of the states (``transitions.extensions.states.Tags``), a parent's for its
+#: children too: ``attempt``, the states of one attempt (an attempt error there aborts it);
+#: ``running``, the states a requested stop leaves for ``interrupted``; ``terminal``, the
+#: states that end a run (``fault`` until an explicit reset).
+TAGS: dict[str, tuple[str, ...]] = {
+    "idle": ("running",),
+    "detect": ("running",),
+    "align": ("running", "attempt"),
+    "separate": ("running", "attempt"),
+    "cut": ("running", "attempt"),
+    "retreat": ("running", "attempt"),
+    "abort": ("running",),
+    "fault": ("terminal",),
+    "done": ("terminal",),
+}
+
+
+def _tagged(tag: str) -> list[str]:
+    """The (top-level) states with ``tag``, in table order."""
+    return [name for name, tags in TAGS.items() if tag in tags]
+
+
+def _with_tags(states: list) -> list:
+    """:data:`STATES` as the machine takes them: each with its tags."""
+    out = []
+    for s in states:
+        spec = dict(s) if isinstance(s, dict) else {"name": s}
+        spec["tags"] = list(TAGS.get(spec["name"], ()))
+        out.append(spec)
+    return out
+
 
 TRANSITIONS: list[dict] = [
     {"trigger": "start", "source": "idle", "dest": "detect"},
@@ -65,11 +111,11 @@ TRANSITIONS: list[dict] = [
     {"trigger": "dragged", "source": "separate.drag", "dest": "cut"},
     {"trigger": "cut", "source": "cut", "dest": "retreat"},
     {"trigger": "delivered", "source": "retreat", "dest": "detect"},
-    {"trigger": "abort", "source": _ATTEMPT, "dest": "abort"},
+    {"trigger": "abort", "source": _tagged("attempt"), "dest": "abort"},
     {"trigger": "recovered", "source": "abort", "dest": "detect"},
     {"trigger": "fault", "source": "*", "dest": "fault"},
     {"trigger": "reset", "source": "fault", "dest": "idle"},
-    {"trigger": "interrupt", "source": _RUNNING, "dest": "interrupted"},
+    {"trigger": "interrupt", "source": _tagged("running"), "dest": "interrupted"},
     {"trigger": "stopped", "source": "interrupted", "dest": "done"},
 ]
 
@@ -88,11 +134,24 @@ STAGES: dict[str, Callable[[Context], str | None]] = {
     "interrupted": interrupted.run,
 }
 
-#: States that end a run (``fault`` until an explicit reset).
-TERMINAL = ("done", "fault")
 
-#: The leaf states a requested stop leaves for ``interrupted``.
-_RUNNING_LEAVES = tuple(s for s in STAGES if s.split(".")[0] in _RUNNING)
+def _build(model: object | None = None) -> _Machine:
+    kwargs = {} if model is None else {"model": model, "model_attribute": "state"}
+    return _Machine(
+        states=_with_tags(STATES),
+        transitions=TRANSITIONS,
+        initial="idle",
+        auto_transitions=False,
+        **kwargs,
+    )
+
+
+def has_tag(machine: HierarchicalMachine, state: str, tag: str) -> bool:
+    """Whether ``state`` (``"separate.drag"``) or one of its parents carries ``tag``."""
+    parts = state.split(".")
+    return any(
+        tag in machine.get_state(".".join(parts[: i + 1])).tags for i in range(len(parts))
+    )
 
 
 class _Model:
@@ -114,14 +173,7 @@ class HarvestMachine:
         # The triggers become methods of this model object (kept apart from this class so
         # trigger names never clash with its methods).
         self.model = _Model()
-        self.machine = _Machine(
-            model=self.model,
-            states=STATES,
-            transitions=TRANSITIONS,
-            initial="idle",
-            auto_transitions=False,
-            model_attribute="state",
-        )
+        self.machine = _build(self.model)
 
     @property
     def state(self) -> str:
@@ -129,45 +181,76 @@ class HarvestMachine:
 
     @property
     def finished(self) -> bool:
-        return self.state in TERMINAL
+        return has_tag(self.machine, self.state, "terminal")
 
     def step(self) -> str:
         """Do the current state's work and fire the trigger it names; the new state."""
         state = self.state
         self.ctx.history.append(state)
+        trigger = self._work(state)
+        if trigger is None or (trigger == "fault" and state == "fault"):
+            return self.state
+        try:
+            self.model.trigger(trigger)
+        except Exception as exc:  # a trigger this state does not have: a bug
+            self._controller_error(state, exc)
+            if state != "fault":
+                self.model.trigger("fault")
+        return self.state
+
+    def _work(self, state: str) -> str | None:
+        """Run ``state``'s work; the trigger to fire (see the module docstring)."""
+        ctx = self.ctx
         work = STAGES.get(state)
         try:
             if self.on_enter is not None:
-                self.on_enter(state, self.ctx)
+                self.on_enter(state, ctx)
             if work is None:
-                return state
+                return None
             if self._stop_now(state):
                 raise StopRequested("stop requested before the state's work")
-            trigger = work(self.ctx)
+            return work(ctx)
         except StopRequested as exc:
-            self.ctx.log.info("stop_taken", state=state, detail=str(exc))
-            trigger = (
-                "interrupt"
-                if state in _RUNNING_LEAVES
-                else ("stopped" if state == "interrupted" else None)
-            )
-        except StageAbort as exc:
-            stage = separate.STAGE_OF.get(state, "before")
-            self.ctx.failure = (exc.reason, stage, exc.message)
-            trigger = "abort" if state != "abort" else "fault"
+            ctx.log.info("stop_taken", state=state, detail=str(exc))
+            if has_tag(self.machine, state, "running"):
+                return "interrupt"
+            return "stopped" if state == "interrupted" else None
+        except AttemptError as exc:
+            in_attempt = has_tag(self.machine, state, "attempt")
+            if not in_attempt and state != "abort":  # no attempt to abort (``detect``)
+                ctx.fault = f"{type(exc).__name__} in {state}: {exc}"
+                return "fault"
+            message = getattr(exc, "message", str(exc))
+            ctx.failure = (abort_reason(exc), separate.STAGE_OF.get(state, "before"), message)
+            return "abort" if in_attempt else "fault"  # abort's own retreat failed
         except HardwareError as exc:
-            self.ctx.fault = f"{type(exc).__name__}: {exc}"
-            trigger = "fault"
-        if trigger is None:
-            return self.state
-        if trigger == "fault" and state == "fault":
-            return self.state
-        self.model.trigger(trigger)
-        return self.state
+            ctx.fault = f"{type(exc).__name__}: {exc}"
+            return "fault"
+        except Exception as exc:  # a bug: nothing escapes, the arm ends safe (``fault``)
+            self._controller_error(state, exc)
+            return "fault"
+
+    def _controller_error(self, state: str, exc: Exception) -> None:
+        ctx = self.ctx
+        ctx.log.error(
+            "controller_error",
+            state=state,
+            attempt=None if ctx.attempt is None else ctx.attempt.record_id,
+            error=f"{type(exc).__name__}: {exc}",
+            exc_info=exc,
+        )
+        if ctx.fault is None:
+            ctx.fault = f"controller error in {state}: {type(exc).__name__}: {exc}"
+            ctx.fault_reason = FailureReason.CONTROLLER_ERROR
 
     def _stop_now(self, state: str) -> bool:
         ctx = self.ctx
-        return ctx.stop_requested.is_set() and not ctx.stopping and state in _RUNNING_LEAVES
+        return (
+            ctx.stop_requested.is_set()
+            and not ctx.stopping
+            and state in STAGES
+            and has_tag(self.machine, state, "running")
+        )
 
     def run(self, max_steps: int = 10_000) -> str:
         """Step until ``done`` or ``fault``; the final state."""
@@ -182,19 +265,20 @@ class HarvestMachine:
     def reset(self) -> None:
         """Leave ``fault`` (an operator's explicit reset)."""
         self.ctx.fault = None
+        self.ctx.fault_reason = None
         self.model.trigger("reset")
 
 
 def mermaid(machine: HarvestMachine | None = None) -> str:
     """The machine as a Mermaid state diagram, generated from the live ``transitions``
-    machine (its states and events), so it cannot drift from the code."""
-    m = (
-        machine.machine
-        if machine is not None
-        else _Machine(
-            states=STATES, transitions=TRANSITIONS, initial="idle", auto_transitions=False
-        )
-    )
+    machine (its states, events and tags), so it cannot drift from the code.
+
+    Not ``transitions.extensions.diagrams`` (``graph_engine="mermaid"``, no extra
+    dependency): that needs a ``HierarchicalGraphMachine`` model, and its output is not
+    this plain diagram: a title front matter, style classes with the model's current state
+    highlighted (the text depends on where the machine is), ids with dots
+    (``separate.drag``), and no end states (``--> [*]``)."""
+    m = machine.machine if machine is not None else _build()
     lines = ["stateDiagram-v2", f"    [*] --> {_id(m.initial)}"]
     for name, state in m.states.items():
         if state.states:
@@ -207,7 +291,7 @@ def mermaid(machine: HarvestMachine | None = None) -> str:
         for source, transitions in event.transitions.items():
             for t in transitions:
                 lines.append(f"    {_id(source)} --> {_id(t.dest)} : {event_name}")
-    lines += [f"    {_id(t)} --> [*]" for t in TERMINAL]
+    lines += [f"    {_id(n)} --> [*]" for n, s in m.states.items() if "terminal" in s.tags]
     return "\n".join(lines)
 
 
@@ -215,4 +299,4 @@ def _id(name: str) -> str:
     return name.replace(".", "__")
 
 
-__all__ = ["STATES", "TRANSITIONS", "FailureReason", "HarvestMachine", "mermaid"]
+__all__ = ["STATES", "TAGS", "TRANSITIONS", "FailureReason", "HarvestMachine", "mermaid"]

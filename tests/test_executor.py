@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import ruckig
-from fakes import FakeClock, RecordingArm, pick_path
+from fakes.devices import FakeClock, RecordingArm, pick_path
 
 from harvester.config import ArmConfig, MotionConfig
 from harvester.hardware import Arm
-from harvester.motion.executor import CycleInfo, TrajectoryExecutor
+from harvester.motion.executor import SOURCES, CycleInfo, StopSource, TrajectoryExecutor
 from harvester.motion.scara import ScaraKinematics
 from harvester.motion.trajectory import JointTrajectory, MotionLimits, TrajectoryPlanner
 
@@ -51,7 +53,7 @@ def test_streams_the_whole_trajectory_at_the_control_rate(traj) -> None:
     arm, _, ex = make(traj)
     seen: list[CycleInfo] = []
     result = ex.execute(traj, monitor=lambda info: seen.append(info))
-    assert result.completed and result.source == "completed" and result.reason is None
+    assert result.completed and result.source is StopSource.COMPLETED and result.reason is None
     n = len(traj.sample_at_rate(MOTION.control_rate_hz).time) - 1
     assert result.cycles == len(arm.setpoints) == n == len(seen)
     expected = traj.sample_at_rate(MOTION.control_rate_hz)
@@ -92,7 +94,7 @@ def test_monitor_stop_decelerates_within_limits_and_ends_at_rest(traj, when) -> 
 
     result = ex.execute(traj, monitor=monitor)
     assert not result.completed
-    assert result.source == "monitor" and result.reason == "berry_lost"
+    assert result.source is StopSource.MONITOR and result.reason == "berry_lost"
     assert result.stop_time == pytest.approx((stop_at - 1) * PERIOD)
     braking = arm.setpoints[stop_at - 1:]
     assert len(braking) > 3  # a ramp, not an instantaneous halt
@@ -113,7 +115,7 @@ def test_fault_stops_smoothly(traj) -> None:
     stop_at = _moving_index(traj)
     arm, _, ex = make(traj, fault_after=stop_at)
     result = ex.execute(traj)
-    assert result.source == "fault" and result.reason == "overcurrent_joint2"
+    assert result.source is StopSource.FAULT and result.reason == "overcurrent_joint2"
     assert len(arm.setpoints) > stop_at + 3
     np.testing.assert_allclose(arm.setpoints[-1].velocity, 0.0, atol=1e-9)
     assert_stream_within_limits(arm, traj.start_position)
@@ -123,7 +125,7 @@ def test_estop_sends_nothing_more(traj) -> None:
     stop_at = _moving_index(traj)
     arm, _, ex = make(traj, estop_after=stop_at)
     result = ex.execute(traj)
-    assert result.source == "estop" and not result.completed
+    assert result.source is StopSource.ESTOP and not result.completed
     assert len(arm.setpoints) == stop_at
     assert arm.stop_calls == 0
     assert result.final_state.estop
@@ -133,7 +135,7 @@ def test_estop_during_braking_ends_the_stop(traj) -> None:
     stop_at = _moving_index(traj)
     arm, _, ex = make(traj, fault_after=stop_at, estop_after=stop_at + 3)
     result = ex.execute(traj)
-    assert result.source == "estop" and "overcurrent" in result.reason
+    assert result.source is StopSource.ESTOP and "overcurrent" in result.reason
     assert len(arm.setpoints) == stop_at + 3
 
 
@@ -146,7 +148,7 @@ def test_monitor_that_raises_still_stops_smoothly(traj) -> None:
         return None
 
     result = ex.execute(traj, monitor=monitor)
-    assert result.source == "monitor_error" and "sensor unplugged" in result.reason
+    assert result.source is StopSource.MONITOR_ERROR and "sensor unplugged" in result.reason
     np.testing.assert_allclose(arm.setpoints[-1].velocity, 0.0, atol=1e-9)
     assert_stream_within_limits(arm, traj.start_position)
 
@@ -154,7 +156,7 @@ def test_monitor_that_raises_still_stops_smoothly(traj) -> None:
 def test_hardware_error_asks_the_drive_to_stop(traj) -> None:
     arm, _, ex = make(traj, fail_after=30)
     result = ex.execute(traj)
-    assert result.source == "hardware_error" and "serial link lost" in result.reason
+    assert result.source is StopSource.HARDWARE_ERROR and "serial link lost" in result.reason
     assert arm.stop_calls == 1
     assert len(arm.setpoints) == 30
 
@@ -181,9 +183,9 @@ def test_refuses_to_start_away_from_the_trajectory(traj) -> None:
 
 def test_does_not_start_when_faulted_or_estopped(traj) -> None:
     arm, _, ex = make(traj, fault_after=0)
-    assert ex.execute(traj).source == "fault"
+    assert ex.execute(traj).source is StopSource.FAULT
     arm2, _, ex2 = make(traj, estop_after=0)
-    assert ex2.execute(traj).source == "estop"
+    assert ex2.execute(traj).source is StopSource.ESTOP
     assert arm.setpoints == [] and arm2.setpoints == []
 
 
@@ -201,7 +203,104 @@ def test_stop_uses_ruckig_online_without_waypoints(traj, monkeypatch, capfd) -> 
     arm, _, ex = make(traj)
     capfd.readouterr()
     result = ex.execute(traj, monitor=lambda info: "stop" if info.index == 50 else None)
-    assert result.source == "monitor"
+    assert result.source is StopSource.MONITOR
     assert calls["update"] == len(arm.setpoints) - 49
     out, err = capfd.readouterr()
     assert out == "" and err == ""
+
+
+def test_sources_are_an_enum_with_the_logged_names() -> None:
+    assert SOURCES[:6] == (
+        "completed", "monitor", "monitor_error", "fault", "estop", "hardware_error"
+    )
+    assert SOURCES == tuple(s.value for s in StopSource)
+    assert StopSource("setpoint_refused") is StopSource.SETPOINT_REFUSED
+
+
+class NanArm(RecordingArm):
+    """Reports a non-finite joint ``what`` (position or velocity) once ``after`` setpoints
+    were sent."""
+
+    def __init__(self, *args, what: str = "position", after: int = 0, **kw) -> None:
+        super().__init__(*args, **kw)
+        self.what, self.after = what, after
+
+    def read_state(self):  # type: ignore[no-untyped-def]
+        state = super().read_state()
+        if len(self.setpoints) < self.after:
+            return state
+        bad = getattr(state, self.what).copy()
+        bad[1] = np.nan
+        return dataclasses.replace(state, **{self.what: bad})
+
+
+@pytest.mark.parametrize("what", ["position", "velocity"])
+def test_refuses_to_start_on_a_non_finite_joint_state(traj, what) -> None:
+    clock = FakeClock()
+    arm = NanArm(traj.start_position, clock, what=what)
+    ex = TrajectoryExecutor(arm, MOTION, clock=clock, sleep=clock.sleep)
+    result = ex.execute(traj)
+    assert arm.setpoints == [] and arm.stop_calls == 0
+    assert not result.completed and result.source is StopSource.FAULT
+    assert f"joint {what} is not finite" in result.reason
+    assert result.cycles == 0
+    np.testing.assert_allclose(result.final_setpoint, traj.start_position)
+
+
+def test_a_non_finite_joint_state_while_moving_brakes_smoothly(traj) -> None:
+    stop_at = _moving_index(traj)
+    clock = FakeClock()
+    arm = NanArm(traj.start_position, clock, what="velocity", after=stop_at)
+    ex = TrajectoryExecutor(arm, MOTION, clock=clock, sleep=clock.sleep)
+    result = ex.execute(traj)
+    assert result.source is StopSource.FAULT and "not finite" in result.reason
+    assert len(arm.setpoints) > stop_at + 3  # a ramp from the last setpoint taken
+    np.testing.assert_allclose(arm.setpoints[-1].velocity, 0.0, atol=1e-9)
+    assert_stream_within_limits(arm, traj.start_position)
+
+
+class RefusingArm(RecordingArm):
+    """``send_setpoint`` raises ``error`` (not a ``HardwareError``, e.g. a driver's own
+    limit check) on the calls numbered in ``refuse`` (0-based); a refused setpoint is not
+    taken."""
+
+    def __init__(self, *args, refuse: set[int], error: Exception, **kw) -> None:
+        super().__init__(*args, **kw)
+        self.refuse, self.error, self.calls = refuse, error, 0
+
+    def send_setpoint(self, position, velocity, acceleration) -> None:  # type: ignore[no-untyped-def]
+        call, self.calls = self.calls, self.calls + 1
+        if call in self.refuse:
+            raise self.error
+        super().send_setpoint(position, velocity, acceleration)
+
+
+def test_a_refused_setpoint_brakes_smoothly_from_the_last_one_taken(traj) -> None:
+    stop_at = _moving_index(traj)
+    clock = FakeClock()
+    error = ValueError("setpoint velocity[1] 9.9 exceeds the limit 2.0")
+    arm = RefusingArm(traj.start_position, clock, refuse={stop_at}, error=error)
+    ex = TrajectoryExecutor(arm, MOTION, clock=clock, sleep=clock.sleep)
+    result = ex.execute(traj)
+    assert not result.completed and result.source is StopSource.SETPOINT_REFUSED
+    assert "ValueError" in result.reason and "exceeds the limit" in result.reason
+    assert result.stop_time == pytest.approx(stop_at * PERIOD)
+    assert len(arm.setpoints) > stop_at + 3  # a ramp, not an instantaneous halt
+    np.testing.assert_allclose(arm.setpoints[-1].velocity, 0.0, atol=1e-9)
+    np.testing.assert_allclose(arm.setpoints[-1].acceleration, 0.0, atol=1e-9)
+    np.testing.assert_allclose(result.final_setpoint, arm.setpoints[-1].position)
+    assert_stream_within_limits(arm, traj.start_position)
+    assert arm.stop_calls == 0
+
+
+def test_a_refused_braking_setpoint_asks_the_drive_to_stop(traj) -> None:
+    stop_at = _moving_index(traj)
+    clock = FakeClock()
+    arm = RefusingArm(
+        traj.start_position, clock, refuse={stop_at, stop_at + 3}, error=KeyError("bad")
+    )
+    ex = TrajectoryExecutor(arm, MOTION, clock=clock, sleep=clock.sleep)
+    result = ex.execute(traj)
+    assert result.source is StopSource.SETPOINT_REFUSED and "while stopping" in result.reason
+    assert arm.stop_calls == 1
+    assert len(arm.setpoints) == stop_at + 2

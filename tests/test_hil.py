@@ -24,7 +24,7 @@ from typing import Any, ClassVar
 import numpy as np
 import pytest
 import structlog
-from link_helpers import wait_for
+from fakes.link import wait_for
 
 import harvester.app.compose as app
 from drivers.arm import SerialArm

@@ -7,7 +7,7 @@ from collections.abc import Iterator
 
 import numpy as np
 import pytest
-from link_helpers import wait_for
+from fakes.link import wait_for
 
 from drivers.arm import SerialArm
 from drivers.link import (

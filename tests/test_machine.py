@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import structlog
-from cycle_fakes import Sphere, rig
+from fakes.cycle import Sphere, rig
 
 from harvester.config import Config
 from harvester.records import AttemptStore, Outcome
 from states.context import Context
-from states.machine import TRANSITIONS, HarvestMachine, mermaid
+from states.machine import TAGS, TRANSITIONS, HarvestMachine, has_tag, mermaid
 from states.policies import get_policy
 
 CONFIG = Config()
@@ -110,3 +110,23 @@ def test_diagram_comes_from_the_machine():
     for t in TRANSITIONS:
         assert f": {t['trigger']}" in text
     assert "separate__upward_zigzag --> separate__drag : swallowed_drag" in text
+
+
+def test_state_groups_are_tags_of_the_machine_states(tmp_path):
+    _, _, m = make(tmp_path, [berry(0.0, 0.40, 0.30)])
+    states = m.machine.states
+    assert [n for n, s in states.items() if "attempt" in s.tags] == [
+        "align", "separate", "cut", "retreat"
+    ]
+    assert [n for n, s in states.items() if "terminal" in s.tags] == ["fault", "done"]
+    # a parent's tags hold for its children
+    assert has_tag(m.machine, "separate.drag", "attempt")
+    assert has_tag(m.machine, "separate.bottom_push", "running")
+    assert not has_tag(m.machine, "detect", "attempt")
+    assert not has_tag(m.machine, "interrupted", "running")
+    by_trigger = {t["trigger"]: t for t in TRANSITIONS}
+    assert by_trigger["abort"]["source"] == [n for n, t in TAGS.items() if "attempt" in t]
+    assert by_trigger["interrupt"]["source"] == [n for n, t in TAGS.items() if "running" in t]
+    assert not m.finished
+    text = mermaid(m)
+    assert "    done --> [*]" in text and "    fault --> [*]" in text

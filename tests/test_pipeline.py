@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from synthetic import CAM_TO_ARM, GREEN, RED, K, render
+from fakes.synthetic import CAM_TO_ARM, GREEN, RED, K, render
 
 from harvester.config import Config
 from harvester.hardware import RGBDFrame

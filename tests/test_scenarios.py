@@ -213,6 +213,36 @@ def test_an_injected_sensor_fault_aborts_safely_and_the_next_target_is_tried(
     assert_recorded(run)
 
 
+def test_a_frame_one_row_short_during_align_aborts_and_retreats(tmp_path: Path) -> None:
+    """A camera frame one row short (a ``FrameError``) while re-localising the target: the
+    attempt is aborted with a named reason, the arm retreats, nothing escapes the machine."""
+
+    def shorten(state: str, ctx: Any, robot: SimRobot, seen: dict[str, Any]) -> None:
+        if state == "align" and "short" not in seen:
+            seen["short"] = True
+            camera = ctx.devices.camera
+            capture = camera.capture
+
+            def once() -> Any:
+                camera.capture = capture
+                frame = capture()
+                return dataclasses.replace(frame, rgb=frame.rgb[:-1], depth=frame.depth[:-1])
+
+            camera.capture = once
+        if state == "detect" and "short" in seen and "after" not in seen:
+            seen["after"] = {"tool": ctx.tool_point(), "arm": ctx.devices.arm.read_state()}
+
+    run = harvest(tmp_path, hook=shorten, scenario="isolated")
+    (rec,) = run.records
+    assert rec.failure_reason == "bad_frame" and rec.failure_stage == "before"
+    assert run.attempt_states(0) == ["align", "abort"]
+    after = run.seen["after"]
+    assert after["tool"][2] <= Config().harvest.safe_z + 1e-3  # retreated below the plants
+    assert not after["arm"].fault and not after["arm"].estop
+    assert run.summary["final_state"] == "done" and run.robot.truth.cut() == []
+    assert_recorded(run)
+
+
 def test_an_emergency_stop_ends_in_fault(tmp_path: Path) -> None:
     def press(state: str, ctx: Any, robot: SimRobot, seen: dict[str, Any]) -> None:
         if state == "separate.upward_zigzag":

@@ -11,11 +11,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
-from link_helpers import wait_for
+from fakes.link import wait_for
 
-from drivers.arm import SerialArm
+from drivers.arm import SerialArm, SetpointRefused
 from drivers.gripper import SerialGripper
 from drivers.link import LinkConfig, SerialLink
+from drivers.protocol import STATE_BERRY, GripperStateMsg, JointStateMsg
 from harvester.config import ArmConfig, MotionConfig
 from harvester.hardware import (
     Arm,
@@ -79,20 +80,28 @@ def test_setpoints_outside_the_limits_never_reach_the_firmware(
     acceleration: np.ndarray,
     message: str,
 ) -> None:
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(SetpointRefused, match=message) as refused:
         rig.arm.send_setpoint(np.array(position), np.asarray(velocity), np.asarray(acceleration))
+    assert isinstance(refused.value, HardwareError)  # the executor's stop path handles it
+    assert not isinstance(refused.value, ValueError)
     rig.arm.send_setpoint(np.array(ARM.home), ZERO, ZERO)  # a good one still goes through
     assert wait_for(lambda: rig.emulator.setpoints_applied == 1)
     assert rig.emulator.received["SETPOINT"] == 1
     assert rig.emulator.violations == []
 
 
-def test_float32_rounding_never_leaves_the_limits(rig: Rig) -> None:
+def test_float32_rounding_never_leaves_the_limits() -> None:
     hi, vmax = np.array(ARM.joint_max), np.array(MOTION.max_joint_velocity)
     assert np.any(hi.astype(np.float32).astype(float) > hi)  # 2.7 rounds up in float32
-    rig.arm.send_setpoint(hi, vmax, -np.array(MOTION.max_joint_acceleration))
-    assert wait_for(lambda: len(rig.ideal.setpoints) == 1)
-    p, v, a = rig.ideal.setpoints[0]
+    ideal = IdealArm(home=tuple(hi))  # at the limits already: no step to get there
+    with FirmwareEmulator(ideal, limits=LIMITS) as emu, SerialLink(emu.device_path) as lnk:
+        arm = SerialArm(lnk, ARM, MOTION)
+        arm.enable()
+        arm.home()
+        arm.send_setpoint(hi, vmax, -np.array(MOTION.max_joint_acceleration))
+        assert wait_for(lambda: len(ideal.setpoints) == 1)
+        assert emu.violations == []
+    p, v, a = ideal.setpoints[0]
     assert LIMITS.violation(p, v, a) is None
     assert np.all(p <= hi) and np.all(np.abs(v) <= vmax)
     np.testing.assert_allclose(p, hi, atol=1e-6)
@@ -135,11 +144,88 @@ def test_gripper_commands_and_telemetry(rig: Rig) -> None:
     assert rig.hand.commands == ["close", "cut", "open"]
 
 
+# ----- non-finite telemetry ------------------------------------------------------------------
+
+
+@pytest.fixture
+def loop() -> Iterator[SerialLink]:
+    """A link that hears what it sends: the test plays the device's telemetry."""
+    with SerialLink("loop://", LinkConfig(handshake=False)) as lnk:
+        yield lnk
+
+
+def _latest(link: SerialLink, message: JointStateMsg | GripperStateMsg) -> None:
+    link.send(message)
+    assert wait_for(lambda: (link.latest(type(message)) or (None,))[0] is not None)
+
+
+@pytest.mark.parametrize(
+    ("position", "velocity", "field"),
+    [
+        ((math.nan, 1.2, 0.05), (0.0, 0.0, 0.0), "position q1"),
+        ((0.0, 1.2, math.inf), (0.0, 0.0, 0.0), "position q3"),
+        ((0.0, 1.2, 0.05), (0.0, -math.inf, 0.0), "velocity q2"),
+    ],
+)
+def test_non_finite_joint_telemetry_is_a_device_fault(
+    loop: SerialLink, position: tuple[float, ...], velocity: tuple[float, ...], field: str
+) -> None:
+    arm = SerialArm(loop, ARM, MOTION)
+    _latest(loop, JointStateMsg(0.0, position, velocity, 0x03, ""))  # type: ignore[arg-type]
+    with pytest.raises(DeviceFault, match=f"non-finite joint telemetry: {field}"):
+        arm.read_state()
+    _latest(loop, JointStateMsg(0.0, (0.0, 1.2, 0.05), (0.0, 0.0, 0.0), 0x03, ""))
+    assert wait_for(lambda: arm.read_state().enabled)  # good telemetry reads again
+
+
+@pytest.mark.parametrize(
+    ("changes", "field"),
+    [
+        ({"ir": (0.1, math.nan, 0.0)}, "ir 2"),
+        ({"berry_offset": (math.inf, 0.0)}, "berry_offset x"),
+        ({"berry_offset": (0.0, math.nan), "flags": 0}, "berry_offset y"),  # even without berry
+        ({"finger_opening": -math.inf}, "finger_opening"),
+    ],
+)
+def test_non_finite_gripper_telemetry_is_a_device_fault(
+    loop: SerialLink, changes: dict[str, object], field: str
+) -> None:
+    import dataclasses
+
+    gripper = SerialGripper(loop)
+    good = GripperStateMsg(0.0, (0.1, 0.2, 0.3), (0.001, -0.002), 0.5, STATE_BERRY, 0, "")
+    _latest(loop, dataclasses.replace(good, **changes))  # type: ignore[arg-type]
+    with pytest.raises(DeviceFault, match=f"gripper: non-finite telemetry: {field}"):
+        gripper.read()
+    _latest(loop, good)
+    assert wait_for(lambda: gripper.read().finger_opening == pytest.approx(0.5))
+
+
+def test_non_finite_telemetry_from_the_firmware_stops_the_stream(rig: Rig) -> None:
+    rig.ideal.q = np.array([0.0, math.nan, 0.05])  # a broken encoder
+    assert wait_for(lambda: _raises_device_fault(rig.arm.read_state))
+
+
+def _raises_device_fault(read: object) -> bool:
+    try:
+        read()  # type: ignore[operator]
+    except DeviceFault as exc:
+        return "non-finite joint telemetry: position q2" in str(exc)
+    return False
+
+
 def _trajectory(t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A sinusoid around home, within the limits [rad, rad, m]."""
+    """A smooth back-and-forth from home, within the limits [rad, rad, m]: ``home + amp *
+    (1 - cos(w t))^2 / 4``, which starts at rest with zero acceleration (as a jerk-limited
+    motion does), so the firmware's step check accepts it from the first setpoint on even
+    when the first few are lost."""
     amp, w = np.array([0.5, 0.5, 0.03]), 2 * math.pi * 0.5
     home = np.array(ARM.home)
-    return (home + amp * np.sin(w * t), amp * w * np.cos(w * t), -amp * w * w * np.sin(w * t))
+    c, s = math.cos(w * t), math.sin(w * t)
+    f = (1 - c) ** 2 / 4
+    fd = w * (1 - c) * s / 2
+    fdd = w * w * (s * s + (1 - c) * c) / 2
+    return home + amp * f, amp * fd, amp * fdd
 
 
 def test_lost_setpoints_are_filled_without_a_jump() -> None:
@@ -218,8 +304,9 @@ def test_fault_campaign_over_setpoint_streaming() -> None:
         arm.enable()
         arm.home()
         start = time.monotonic()
+        restart = 0  # the cycle the motion (re)started at home
         for i in range(n):
-            p, v, a = _trajectory(i * period)
+            p, v, a = _trajectory((i - restart) * period)
             try:
                 state = arm.read_state()
                 if state.fault:
@@ -228,12 +315,13 @@ def test_fault_campaign_over_setpoint_streaming() -> None:
                     attempted_bad += 1
                     try:
                         arm.send_setpoint(p + np.array([10.0, 0.0, 0.0]), v, a)
-                    except ValueError:
+                    except SetpointRefused:
                         refused += 1
                 arm.send_setpoint(p, v, a)
             except HardwareError as exc:
                 incidents.append(Incident(f"{type(exc).__name__}: {exc}"))
                 _recover(arm, lnk, incidents[-1])
+                restart = i + 1  # homed again: the motion starts over from home
             time.sleep(max(0.0, start + (i + 1) * period - time.monotonic()))
         assert lnk.connected
         arm.stop()

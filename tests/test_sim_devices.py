@@ -1,4 +1,6 @@
-"""Simulated arm and gripper through their Protocols, ground truth and fault injection."""
+"""Simulated arm and gripper through their Protocols, ground truth and fault injection.
+
+``robot`` (``tests/conftest.py``): a fresh, homed robot on the standard scene."""
 
 from __future__ import annotations
 
@@ -34,13 +36,6 @@ def _swallow(robot: SimRobot, centre: np.ndarray) -> None:
     below = go_below(robot, top, 0.12)
     move_line(robot, below, top, 0.08)
     robot.advance(0.3)
-
-
-@pytest.fixture()
-def robot() -> SimRobot:
-    r = SimRobot.from_seed(3, "malling_centenary")
-    r.ready()
-    return r
 
 
 def test_protocols_and_ready(robot: SimRobot) -> None:

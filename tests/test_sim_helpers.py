@@ -1,8 +1,10 @@
-"""Helpers for the simulator tests: closed-form SCARA IK and setpoint streaming."""
+"""Helpers for the simulator tests (and the Arm contract): closed-form SCARA IK and
+setpoint streaming."""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 
 import numpy as np
 
@@ -19,17 +21,26 @@ def ik(robot: SimRobot, p: np.ndarray) -> np.ndarray:
     return np.array([q1, q2, z])
 
 
-def move_joints(robot: SimRobot, target: np.ndarray, duration: float) -> None:
-    """Stream a smooth (cosine) joint move to ``target`` over ``duration`` seconds."""
-    start = robot.arm.q_cmd.copy()
-    n = max(1, math.ceil(duration / robot.arm.period))
-    dt = robot.arm.period
+def cosine_move(
+    start: np.ndarray, target: np.ndarray, duration: float, period: float
+) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """The setpoints ``(position, velocity, acceleration)`` of a smooth (cosine) joint move
+    from ``start`` to ``target`` over ``duration`` seconds, one every ``period`` seconds;
+    it starts and ends at rest."""
+    n = max(1, math.ceil(duration / period))
+    dt = period
     for k in range(1, n + 1):
         s = 0.5 - 0.5 * math.cos(math.pi * k / n)
         ds = 0.5 * math.pi / n * math.sin(math.pi * k / n) / dt
         dds = 0.5 * (math.pi / n) ** 2 * math.cos(math.pi * k / n) / dt**2
-        robot.arm.send_setpoint(start + s * (target - start), ds * (target - start),
-                                dds * (target - start))
+        yield start + s * (target - start), ds * (target - start), dds * (target - start)
+
+
+def move_joints(robot: SimRobot, target: np.ndarray, duration: float) -> None:
+    """Stream a smooth (cosine) joint move to ``target`` over ``duration`` seconds."""
+    start = robot.arm.q_cmd.copy()
+    for p, v, a in cosine_move(start, target, duration, robot.arm.period):
+        robot.arm.send_setpoint(p, v, a)
 
 
 def move_line(robot: SimRobot, p0: np.ndarray, p1: np.ndarray, speed: float) -> None:

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import ruckig
-from fakes import pick_path
+from fakes.devices import pick_path
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 

@@ -1,6 +1,6 @@
 """Motion: SCARA kinematics, straight-line jerk-limited trajectories, streaming executor."""
 
-from harvester.motion.executor import CycleInfo, ExecutionResult, TrajectoryExecutor
+from harvester.motion.executor import CycleInfo, ExecutionResult, StopSource, TrajectoryExecutor
 from harvester.motion.scara import ScaraKinematics, UnreachableError
 from harvester.motion.trajectory import (
     JointTrajectory,
@@ -17,6 +17,7 @@ __all__ = [
     "JointTrajectory",
     "MotionLimits",
     "ScaraKinematics",
+    "StopSource",
     "TrajectoryCheck",
     "TrajectoryExecutor",
     "TrajectoryPlanner",

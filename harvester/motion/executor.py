@@ -16,9 +16,11 @@ Stopping. Each cycle, before sending:
 * ``state.estop``: the safety circuit has already cut the drive power and the brakes hold
   the arm. Commanding a deceleration is impossible, and setpoints sent now could make the
   arm jump when the power returns, so the executor sends nothing more (and does not call
-  ``Arm.stop``) and returns at once with the measured state (``source == "estop"``).
-* ``state.fault`` (``"fault"``), a monitor reason (``"monitor"``), a monitor that raises
-  (``"monitor_error"``) or a disabled arm: the executor brakes. ruckig's online mode
+  ``Arm.stop``) and returns at once with the measured state (:attr:`StopSource.ESTOP`).
+* ``state.fault`` (:attr:`StopSource.FAULT`), a measured position or velocity that is not
+  finite (``FAULT``: no working arm reports that), a monitor reason
+  (:attr:`StopSource.MONITOR`), a monitor that raises (:attr:`StopSource.MONITOR_ERROR`)
+  or a disabled arm (``FAULT``): the executor brakes. ruckig's online mode
   (``Ruckig(3, 1 / rate)``, velocity control interface, target velocity and acceleration
   zero) starts from the last commanded joint position, velocity and acceleration and
   streams a jerk-limited deceleration to rest within the joint velocity, acceleration and
@@ -27,7 +29,16 @@ Stopping. Each cycle, before sending:
   Cartesian line. An e-stop during the braking ends it as above.
 * ``send_setpoint`` raising :class:`~harvester.hardware.HardwareError`: the stream is
   broken, so the executor asks the drive to stop by itself (``Arm.stop``, which decelerates
-  within the limits) and returns ``source == "hardware_error"``.
+  within the limits) and returns :attr:`StopSource.HARDWARE_ERROR`.
+* ``send_setpoint`` raising anything else (a driver refusing the value, e.g. its own limit
+  check's ``ValueError``): that setpoint was not taken but the link works, so the executor
+  brakes as above from the last setpoint the arm took, and returns
+  :attr:`StopSource.SETPOINT_REFUSED`. A braking setpoint refused too ends the braking:
+  the drive is asked to stop by itself (``Arm.stop``).
+
+Before the first setpoint the arm must be enabled, free of faults and e-stop
+(``FAULT`` / ``ESTOP`` results, nothing sent), report a finite joint state (else a
+``FAULT`` result, nothing sent) and stand at the trajectory start (else ``ValueError``).
 
 The result is a frozen :class:`ExecutionResult`: completed or stopped, why, when, where
 (final commanded joint position and tool point, last measured state) and deadline misses.
@@ -35,6 +46,7 @@ The result is a frozen :class:`ExecutionResult`: completed or stopped, why, when
 
 from __future__ import annotations
 
+import enum
 import math
 import time
 from collections.abc import Callable
@@ -45,11 +57,28 @@ import ruckig
 
 from harvester.config import MotionConfig
 from harvester.hardware import Arm, HardwareError, JointState
+from harvester.motion.joint_trajectory import JointTrajectory, TrajectorySample
+from harvester.motion.limits import MotionLimits
 from harvester.motion.scara import ScaraKinematics
-from harvester.motion.trajectory import JointTrajectory, MotionLimits, TrajectorySample
 
-#: Why an execution ended.
-SOURCES = ("completed", "monitor", "monitor_error", "fault", "estop", "hardware_error")
+
+class StopSource(enum.Enum):
+    """Why an execution ended; ``value`` is the name logs and messages use."""
+
+    COMPLETED = "completed"
+    MONITOR = "monitor"  # the monitor returned a reason
+    MONITOR_ERROR = "monitor_error"  # the monitor raised
+    FAULT = "fault"  # the arm reported a fault, is disabled, or reports a non-finite state
+    ESTOP = "estop"  # the emergency stop is engaged
+    HARDWARE_ERROR = "hardware_error"  # reading the state or sending raised HardwareError
+    SETPOINT_REFUSED = "setpoint_refused"  # send_setpoint raised anything else
+
+
+#: Why an execution ended (the values of :class:`StopSource`).
+SOURCES = tuple(s.value for s in StopSource)
+
+#: The last commanded joint position, velocity and acceleration.
+_Setpoint = tuple[np.ndarray, np.ndarray, np.ndarray]
 
 
 @dataclass(frozen=True, eq=False)
@@ -73,7 +102,7 @@ Monitor = Callable[[CycleInfo], "str | None"]
 class ExecutionResult:
     """How an execution ended.
 
-    ``source`` is one of :data:`SOURCES` and ``reason`` the detail (``None`` when
+    ``source`` says why (a :class:`StopSource`) and ``reason`` the detail (``None`` when
     completed). ``stop_time`` is the trajectory time at which the stop began (``None`` when
     completed); ``elapsed`` the clock time from the first cycle to the end, s.
     ``final_setpoint`` is the last commanded joint position (at rest unless the stop was an
@@ -82,7 +111,7 @@ class ExecutionResult:
     """
 
     completed: bool
-    source: str
+    source: StopSource
     reason: str | None
     stop_time: float | None
     elapsed: float
@@ -92,6 +121,20 @@ class ExecutionResult:
     cycles: int
     deadline_misses: int
     worst_lateness: float
+
+
+def _state_problem(state: JointState) -> str | None:
+    """Why ``state`` does not let a motion go on (a fault, a disabled arm, a position or
+    velocity that is not finite), or ``None``. The e-stop is checked apart."""
+    if state.fault is not None:
+        return state.fault
+    if not state.enabled:
+        return "arm is not enabled"
+    for name in ("position", "velocity"):
+        value = np.asarray(getattr(state, name), dtype=float)
+        if not np.all(np.isfinite(value)):
+            return f"the measured joint {name} is not finite: {value.tolist()}"
+    return None
 
 
 class _Schedule:
@@ -150,13 +193,10 @@ class TrajectoryExecutor:
         kin = trajectory.kinematics
         state = self.arm.read_state()
         start_q = trajectory.start_position
-        if state.estop:
-            return self._result(
-                False, "estop", "emergency stop engaged", 0.0, 0.0, state, start_q, kin, 0, None
-            )
-        pre = state.fault or (None if state.enabled else "arm is not enabled")
-        if pre is not None:
-            return self._result(False, "fault", pre, 0.0, 0.0, state, start_q, kin, 0, None)
+        pre = "emergency stop engaged" if state.estop else _state_problem(state)
+        if pre is not None:  # nothing is sent
+            source = StopSource.ESTOP if state.estop else StopSource.FAULT
+            return self._result(False, source, pre, 0.0, 0.0, state, start_q, kin, 0, None)
         measured = np.asarray(state.position, dtype=float)
         err = np.abs(measured - start_q)
         if np.any(err > self.motion.start_tolerance):
@@ -169,7 +209,7 @@ class TrajectoryExecutor:
 
         smp = trajectory.sample_at_rate(self.rate_hz)
         sched = _Schedule(self.clock, self.sleep, self.period)
-        last = (start_q.copy(), np.zeros(3), np.zeros(3))
+        last: _Setpoint = (start_q.copy(), np.zeros(3), np.zeros(3))
         cycles = 0
         for i in range(1, len(smp.time)):
             try:
@@ -177,17 +217,15 @@ class TrajectoryExecutor:
             except HardwareError as exc:
                 return self._hardware_error(exc, smp.time[i - 1], last, kin, cycles, sched)
             if state.estop:
-                return self._result(
-                    False,
-                    "estop",
+                return self._stopped(
+                    StopSource.ESTOP,
                     "emergency stop engaged",
                     smp.time[i - 1],
-                    sched.elapsed(),
-                    state,
                     last[0],
                     kin,
                     cycles,
                     sched,
+                    state,
                 )
             source, reason = self._stop_reason(state, monitor, i, smp)
             if source is not None:
@@ -197,12 +235,31 @@ class TrajectoryExecutor:
                 self.arm.send_setpoint(*sp)
             except HardwareError as exc:
                 return self._hardware_error(exc, smp.time[i - 1], last, kin, cycles, sched)
+            except Exception as exc:  # refused (not taken): brake from the last one taken
+                return self._brake(
+                    StopSource.SETPOINT_REFUSED,
+                    _refusal(exc),
+                    smp.time[i - 1],
+                    last,
+                    kin,
+                    cycles,
+                    sched,
+                )
             last = sp
             cycles += 1
             sched.wait()
         state = self.arm.read_state()
         return self._result(
-            True, "completed", None, None, sched.elapsed(), state, last[0], kin, cycles, sched
+            True,
+            StopSource.COMPLETED,
+            None,
+            None,
+            sched.elapsed(),
+            state,
+            last[0],
+            kin,
+            cycles,
+            sched,
         )
 
     # ------------------------------------------------------------------ steps
@@ -212,11 +269,10 @@ class TrajectoryExecutor:
         monitor: Monitor | None,
         i: int,
         smp: TrajectorySample,
-    ) -> tuple[str | None, str | None]:
-        if state.fault is not None:
-            return "fault", state.fault
-        if not state.enabled:
-            return "fault", "arm is not enabled"
+    ) -> tuple[StopSource | None, str | None]:
+        problem = _state_problem(state)
+        if problem is not None:
+            return StopSource.FAULT, problem
         if monitor is None:
             return None, None
         info = CycleInfo(
@@ -229,17 +285,17 @@ class TrajectoryExecutor:
         try:
             reason = monitor(info)
         except Exception as exc:  # a broken monitor must still stop the arm smoothly
-            return "monitor_error", f"monitor raised {exc!r}"
+            return StopSource.MONITOR_ERROR, f"monitor raised {exc!r}"
         if reason is None:
             return None, None
-        return "monitor", str(reason)
+        return StopSource.MONITOR, str(reason)
 
     def _brake(
         self,
-        source: str,
+        source: StopSource,
         reason: str | None,
         stop_time: float,
-        last: tuple[np.ndarray, np.ndarray, np.ndarray],
+        last: _Setpoint,
         kin: ScaraKinematics,
         cycles: int,
         sched: _Schedule,
@@ -265,14 +321,10 @@ class TrajectoryExecutor:
             result = otg.update(inp, out)
             if result not in (ruckig.Result.Working, ruckig.Result.Finished):
                 # cannot compute a braking profile: let the drive stop by itself
-                self._drive_stop()
-                return self._result(
-                    False,
+                return self._drive_stopped(
                     source,
                     f"{reason} (braking failed: {result})",
                     stop_time,
-                    sched.elapsed(),
-                    self.arm.read_state(),
                     position,
                     kin,
                     cycles,
@@ -285,17 +337,15 @@ class TrajectoryExecutor:
             except HardwareError as exc:
                 return self._hardware_error(exc, stop_time, last, kin, cycles, sched)
             if state.estop:
-                return self._result(
-                    False,
-                    "estop",
+                return self._stopped(
+                    StopSource.ESTOP,
                     f"emergency stop while stopping ({reason})",
                     stop_time,
-                    sched.elapsed(),
-                    state,
                     position,
                     kin,
                     cycles,
                     sched,
+                    state,
                 )
             sp = (
                 np.array(out.new_position),
@@ -308,6 +358,16 @@ class TrajectoryExecutor:
                 self.arm.send_setpoint(*sp)
             except HardwareError as exc:
                 return self._hardware_error(exc, stop_time, sp, kin, cycles, sched)
+            except Exception as exc:  # a braking setpoint refused: the drive stops itself
+                return self._drive_stopped(
+                    StopSource.SETPOINT_REFUSED,
+                    f"{_refusal(exc)} (while stopping: {reason})",
+                    stop_time,
+                    position,
+                    kin,
+                    cycles,
+                    sched,
+                )
             position = sp[0]
             last = sp
             cycles += 1
@@ -319,18 +379,7 @@ class TrajectoryExecutor:
             if n >= max_cycles:  # pragma: no cover - ruckig finishes within its duration
                 self._drive_stop()
                 break
-        return self._result(
-            False,
-            source,
-            reason,
-            stop_time,
-            sched.elapsed(),
-            self.arm.read_state(),
-            position,
-            kin,
-            cycles,
-            sched,
-        )
+        return self._stopped(source, reason, stop_time, position, kin, cycles, sched)
 
     def _drive_stop(self) -> None:
         try:
@@ -338,11 +387,44 @@ class TrajectoryExecutor:
         except HardwareError:
             pass  # nothing more can be done from here; the caller goes to its fault state
 
+    def _drive_stopped(
+        self,
+        source: StopSource,
+        reason: str,
+        stop_time: float,
+        position: np.ndarray,
+        kin: ScaraKinematics,
+        cycles: int,
+        sched: _Schedule,
+    ) -> ExecutionResult:
+        """Braking cannot go on: ask the drive to stop by itself; the result."""
+        self._drive_stop()
+        return self._stopped(source, reason, stop_time, position, kin, cycles, sched)
+
+    def _stopped(
+        self,
+        source: StopSource,
+        reason: str | None,
+        stop_time: float,
+        position: np.ndarray,
+        kin: ScaraKinematics,
+        cycles: int,
+        sched: _Schedule,
+        state: JointState | None = None,
+    ) -> ExecutionResult:
+        """The result of a stopped execution (``state``: the last measured one, else read
+        now)."""
+        elapsed = sched.elapsed()
+        state = self.arm.read_state() if state is None else state
+        return self._result(
+            False, source, reason, stop_time, elapsed, state, position, kin, cycles, sched
+        )
+
     def _hardware_error(
         self,
         exc: HardwareError,
         stop_time: float,
-        last: tuple[np.ndarray, np.ndarray, np.ndarray],
+        last: _Setpoint,
         kin: ScaraKinematics,
         cycles: int,
         sched: _Schedule,
@@ -352,23 +434,21 @@ class TrajectoryExecutor:
             state = self.arm.read_state()
         except HardwareError:
             state = JointState(np.asarray(last[0]), np.zeros(3), self.clock(), fault=str(exc))
-        return self._result(
-            False,
-            "hardware_error",
+        return self._stopped(
+            StopSource.HARDWARE_ERROR,
             f"{type(exc).__name__}: {exc}",
             stop_time,
-            sched.elapsed(),
-            state,
             last[0],
             kin,
             cycles,
             sched,
+            state,
         )
 
     @staticmethod
     def _result(
         completed: bool,
-        source: str,
+        source: StopSource,
         reason: str | None,
         stop_time: float | None,
         elapsed: float,
@@ -392,3 +472,7 @@ class TrajectoryExecutor:
             deadline_misses=0 if sched is None else sched.misses,
             worst_lateness=0.0 if sched is None else sched.worst_lateness,
         )
+
+
+def _refusal(exc: Exception) -> str:
+    return f"setpoint refused: {type(exc).__name__}: {exc}"

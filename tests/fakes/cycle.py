@@ -7,8 +7,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from synthetic import CAM_TO_ARM, GREEN, RED, K, render
 
+from fakes.synthetic import CAM_TO_ARM, GREEN, RED, K, render
 from harvester.config import Config
 from harvester.hardware import (
     CameraIntrinsics,

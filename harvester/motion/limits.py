@@ -1,0 +1,83 @@
+"""Joint and Cartesian velocity, acceleration and jerk limits, and their usage."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from harvester.config import MotionConfig
+
+
+@dataclass(frozen=True, eq=False)
+class MotionLimits:
+    """Joint (``(3,)`` each) and Cartesian velocity, acceleration and jerk limits, SI."""
+
+    joint_velocity: np.ndarray
+    joint_acceleration: np.ndarray
+    joint_jerk: np.ndarray
+    cartesian_velocity: float
+    cartesian_acceleration: float
+    cartesian_jerk: float
+
+    def __post_init__(self) -> None:
+        for name in ("joint_velocity", "joint_acceleration", "joint_jerk"):
+            arr = np.array(getattr(self, name), dtype=float).reshape(-1)
+            if arr.shape != (3,) or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+                raise ValueError(f"{name} must be three positive finite numbers, got {arr}")
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+        for name in ("cartesian_velocity", "cartesian_acceleration", "cartesian_jerk"):
+            value = float(getattr(self, name))
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive finite number, got {value}")
+            object.__setattr__(self, name, value)
+
+    @classmethod
+    def from_config(cls, motion: MotionConfig) -> MotionLimits:
+        return cls(
+            joint_velocity=np.asarray(motion.max_joint_velocity, dtype=float),
+            joint_acceleration=np.asarray(motion.max_joint_acceleration, dtype=float),
+            joint_jerk=np.asarray(motion.max_joint_jerk, dtype=float),
+            cartesian_velocity=motion.max_cartesian_velocity,
+            cartesian_acceleration=motion.max_cartesian_acceleration,
+            cartesian_jerk=motion.max_cartesian_jerk,
+        )
+
+    def scaled(self, factor: float) -> MotionLimits:
+        """Every limit multiplied by ``factor``."""
+        return MotionLimits(
+            self.joint_velocity * factor,
+            self.joint_acceleration * factor,
+            self.joint_jerk * factor,
+            self.cartesian_velocity * factor,
+            self.cartesian_acceleration * factor,
+            self.cartesian_jerk * factor,
+        )
+
+
+def usage_rows(
+    limits: MotionLimits,
+    qd: np.ndarray,
+    qdd: np.ndarray,
+    qddd: np.ndarray,
+    pd: np.ndarray,
+    pdd: np.ndarray,
+    pddd: np.ndarray,
+) -> np.ndarray:
+    """Per sample ``(N, 3)``: the worst fraction of the velocity, acceleration and jerk
+    limits used by any joint or by the tool point."""
+    rv = np.maximum(
+        np.max(np.abs(qd) / limits.joint_velocity, axis=-1),
+        np.linalg.norm(pd, axis=-1) / limits.cartesian_velocity,
+    )
+    ra = np.maximum(
+        np.max(np.abs(qdd) / limits.joint_acceleration, axis=-1),
+        np.linalg.norm(pdd, axis=-1) / limits.cartesian_acceleration,
+    )
+    rj = np.maximum(
+        np.max(np.abs(qddd) / limits.joint_jerk, axis=-1),
+        np.linalg.norm(pddd, axis=-1) / limits.cartesian_jerk,
+    )
+    return np.stack((rv, ra, rj), axis=-1)
