@@ -358,7 +358,8 @@ def calibration_from_mapping(data: dict[str, Any], source: str = "<calibration>"
 
 def load_calibration(path: str | Path) -> Calibration:
     """The calibration in the TOML file at ``path``; :class:`CalibrationError` if it is
-    unreadable, malformed or implausible."""
+    unreadable (not a regular file, larger than 1 MiB), malformed (deep nesting, an
+    integer out of range included: :func:`harvester.config.read_toml`) or implausible."""
     return calibration_from_mapping(read_toml(path, CalibrationError), str(path))
 
 

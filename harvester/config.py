@@ -14,6 +14,9 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
+import os
+import stat
+import sys
 import tomllib
 import types
 import typing
@@ -444,8 +447,20 @@ class Config:
 # --------------------------------------------------------------------------------------
 
 
+#: The largest configuration or calibration file read, bytes (both are a few KiB).
+MAX_FILE_BYTES = 1 << 20
+#: The deepest nesting of tables and arrays accepted (a calibration file reaches 4).
+MAX_DEPTH = 16
+#: The largest integer magnitude accepted anywhere in a file (a C ``int64``).
+MAX_INT = 2**63 - 1
+
+
 def _describe(value: Any) -> str:
     return f"{type(value).__name__} {value!r}"
+
+
+def _out_of_range(value: int) -> str:
+    return f"value out of range (an integer of {len(str(abs(value)))} digits)"
 
 
 def _convert_scalar(kind: type, value: Any) -> Any:
@@ -456,10 +471,14 @@ def _convert_scalar(kind: type, value: Any) -> Any:
         raise TypeError(f"expected a boolean, got {_describe(value)}")
     if kind is int:
         if isinstance(value, int) and not isinstance(value, bool):
+            if abs(value) > MAX_INT:
+                raise TypeError(_out_of_range(value))
             return value
         raise TypeError(f"expected an integer, got {_describe(value)}")
     if kind is float:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
+            if isinstance(value, int) and abs(value) > MAX_INT:
+                raise TypeError(_out_of_range(value))
             if not math.isfinite(value):
                 raise TypeError(f"expected a finite number, got {value!r}")
             return float(value)
@@ -568,18 +587,90 @@ def load_config(path: str | Path | None = None) -> Config:
 
 def read_toml(path: str | Path, error: type[ConfigError] = ConfigError) -> dict[str, Any]:
     """The TOML file at ``path`` as a mapping; an ``error`` naming the file when it cannot
-    be read or parsed."""
+    be read or parsed.
+
+    Only a regular file of at most :data:`MAX_FILE_BYTES` is read (a FIFO, a directory or
+    ``/dev/zero`` is refused without waiting on it), nesting deeper than :data:`MAX_DEPTH`,
+    an integer beyond :data:`MAX_INT` and a key that is not printable are refused here, so
+    neither loader meets a ``RecursionError`` or an ``OverflowError`` and every message is
+    one line."""
     source = str(path)
+    raw = _read_regular_file(path, source, error)
     try:
-        text = Path(path).read_text(encoding="utf-8")
-    except OSError as exc:
-        raise error(source, None, f"cannot read the file: {exc.strerror or exc}") from None
+        text = raw.decode("utf-8")
     except UnicodeDecodeError:
         raise error(source, None, "not a UTF-8 text file") from None
     try:
-        return tomllib.loads(text)
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise error(source, None, f"invalid TOML: {exc}") from None
+    except RecursionError:
+        raise error(source, None, f"nesting too deep (more than {MAX_DEPTH} levels)") from None
+    except ValueError:  # int() refuses more than sys.get_int_max_str_digits() digits
+        raise error(source, None, "value out of range (an integer of more than "
+                                  f"{sys.get_int_max_str_digits()} digits)") from None
+    _check_tree(data, source, error)
+    return data
+
+
+def _read_regular_file(path: str | Path, source: str, error: type[ConfigError]) -> bytes:
+    # O_NONBLOCK: opening a FIFO for reading does not wait for a writer.
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+    except OSError as exc:
+        raise error(source, None, f"cannot read the file: {exc.strerror or exc}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise error(source, None, f"not a regular file ({_file_kind(st.st_mode)})")
+        if st.st_size > MAX_FILE_BYTES:
+            raise error(source, None, f"larger than {MAX_FILE_BYTES} bytes ({st.st_size})")
+        os.set_blocking(fd, True)
+        chunks, size = [], 0
+        while size <= MAX_FILE_BYTES:  # it may grow while we read
+            chunk = os.read(fd, MAX_FILE_BYTES + 1 - size)
+            if not chunk:
+                break
+            chunks.append(chunk)
+            size += len(chunk)
+    except OSError as exc:
+        raise error(source, None, f"cannot read the file: {exc.strerror or exc}") from None
+    finally:
+        os.close(fd)
+    if size > MAX_FILE_BYTES:
+        raise error(source, None, f"larger than {MAX_FILE_BYTES} bytes")
+    return b"".join(chunks)
+
+
+def _file_kind(mode: int) -> str:
+    for test, name in ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"),
+                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+                       (stat.S_ISSOCK, "a socket")):  # fmt: skip
+        if test(mode):
+            return name
+    return "not a plain file"  # pragma: no cover
+
+
+def _check_tree(data: Any, source: str, error: type[ConfigError]) -> None:
+    """Refuse deep nesting, huge integers and unprintable keys anywhere in ``data``."""
+    stack: list[tuple[str, Any, int]] = [("", data, 0)]
+    while stack:
+        key, value, depth = stack.pop()
+        if depth > MAX_DEPTH:
+            raise error(source, key or None, f"nesting too deep (more than {MAX_DEPTH} levels)")
+        if isinstance(value, dict):
+            for k, v in value.items():
+                if not k.isprintable():
+                    raise error(source, _join(key, repr(k)), "unknown key (not printable)")
+                stack.append((_join(key, k), v, depth + 1))
+        elif isinstance(value, list):
+            stack.extend((f"{key}[{i}]", v, depth + 1) for i, v in enumerate(value))
+        elif isinstance(value, int) and not isinstance(value, bool) and abs(value) > MAX_INT:
+            raise error(source, key or None, _out_of_range(value))
+
+
+def _join(prefix: str, key: str) -> str:
+    return f"{prefix}.{key}" if prefix else key
 
 
 # --------------------------------------------------------------------------------------

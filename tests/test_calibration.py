@@ -308,7 +308,7 @@ def test_locate_marker_in_a_synthetic_frame_and_refuse_a_hidden_one() -> None:
 def _sim_devices(robot) -> Devices:
     return Devices(arm=robot.arm, gripper=robot.gripper, camera=robot.camera,
                    camera_to_arm=robot.camera_to_arm, clock=lambda: robot.time,
-                   sleep=robot.advance, name="sim:test", extra={"robot": robot})
+                   sleep=robot.advance, name="sim:test", simulator=robot)
 
 
 def test_marker_is_rendered_only_when_mounted() -> None:

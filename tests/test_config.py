@@ -95,3 +95,113 @@ def test_config_is_frozen():
     c = Config()
     with pytest.raises(AttributeError):
         c.separation.r = 1.0  # type: ignore[misc]
+
+
+# --------------------------------------------------------------------------------------
+# Hostile files: both loaders (configuration and calibration) refuse them in one line
+# --------------------------------------------------------------------------------------
+
+
+def _valid_calibration() -> str:
+    from calibration.files import Calibration, Measurement, Residuals, calibration_to_toml
+    from harvester.geometry import Transform
+    from harvester.hardware import CameraIntrinsics
+
+    return calibration_to_toml(Calibration(
+        CameraIntrinsics(1280, 720, 915.0, 915.0, 640.0, 360.0), "sim", Transform.identity(),
+        Measurement("2025-06-01T10:00:00+00:00", poses=16, poses_used=15),
+        Residuals(0.0004, 0.0009, 7, 0.002),
+    ))
+
+
+#: A calibration file every check accepts (its last table is ``[residuals]``).
+VALID_CALIBRATION = _valid_calibration()
+
+
+def _loaders():
+    from calibration.files import CalibrationError, load_calibration
+
+    return [(load_config, ConfigError), (load_calibration, CalibrationError)]
+
+
+HOSTILE = {
+    "400-digit integer for a float": ("[separation]\nr = 1" + "0" * 400 + "\n",
+                                      "value out of range"),
+    "400-digit integer for an integer": ("[separation]\nn_hp = 1" + "0" * 400 + "\n",
+                                         "value out of range"),
+    "5000-digit integer": ("x = 1" + "0" * 5000 + "\n", "value out of range"),
+    "3000 nested arrays": ("x = " + "[" * 3000 + "\n", "nesting too deep"),
+    "3000 nested inline tables": ("x = " + "{a = " * 3000 + "\n", "nesting too deep"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(HOSTILE))
+@pytest.mark.parametrize("which", [0, 1], ids=["config", "calibration"])
+def test_overflow_and_deep_nesting_are_one_line_errors(tmp_path, case, which):
+    text, problem = HOSTILE[case]
+    if which == 1 and case.startswith("400"):  # the calibration file's own number keys
+        text = text.replace("[separation]\nr", "format = 1\n[intrinsics]\nfx").replace(
+            "n_hp", "width"
+        )
+    load, error = _loaders()[which]
+    f = tmp_path / "x.toml"
+    f.write_text(text)
+    with pytest.raises(error) as info:
+        load(f)
+    msg = str(info.value)
+    assert msg.startswith(f"{f}: ") and problem in msg and "\n" not in msg
+
+
+@pytest.mark.parametrize("which", [0, 1], ids=["config", "calibration"])
+def test_only_regular_files_of_bounded_size_are_read(tmp_path, which):
+    import os
+    import threading
+
+    load, error = _loaders()[which]
+    fifo = tmp_path / "fifo.toml"
+    os.mkfifo(fifo)
+    result: list[BaseException | None] = []
+
+    def attempt():
+        try:
+            load(fifo)
+            result.append(None)
+        except BaseException as exc:  # handed to the test thread
+            result.append(exc)
+
+    t = threading.Thread(target=attempt, daemon=True)
+    t.start()
+    t.join(5.0)
+    if t.is_alive():  # unblock the hung reader so the test run can go on
+        with open(fifo, "w"):
+            pass
+        t.join(5.0)
+        pytest.fail("reading a FIFO hung")
+    assert isinstance(result[0], error) and "not a regular file" in str(result[0])
+    assert str(result[0]).startswith(f"{fifo}: ")
+    for special in (tmp_path, "/dev/zero", "/dev/null"):
+        with pytest.raises(error, match="not a regular file") as info:
+            load(special)
+        assert str(info.value).startswith(f"{special}: ")
+    huge = tmp_path / "huge.toml"
+    with open(huge, "wb") as f:
+        f.truncate(2**31)  # sparse: 2 GiB the loader must not read
+    with pytest.raises(error, match="larger than") as info:
+        load(huge)
+    assert str(info.value).startswith(f"{huge}: ") and "\n" not in str(info.value)
+    growing = tmp_path / "ok.toml"
+    growing.write_text("# " + "x" * 1000 + "\n")
+    load_config(growing)  # a comment-only file is fine
+
+
+@pytest.mark.parametrize("which", [0, 1], ids=["config", "calibration"])
+def test_a_key_with_a_newline_still_gives_one_line(tmp_path, which):
+    load, error = _loaders()[which]
+    f = tmp_path / "nl.toml"
+    if which == 1:
+        f.write_text(VALID_CALIBRATION + '"r\\nx" = 1\n')  # into [residuals], checked last
+    else:
+        f.write_text('"sepa\\nration" = 1\n[separation]\n"r\\nx" = 1\n')
+    with pytest.raises(error) as info:
+        load(f)
+    assert "\n" not in str(info.value) and str(info.value).startswith(f"{f}: ")

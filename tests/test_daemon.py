@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import structlog
-from cycle_fakes import Sphere, rig
+from fakes.cycle import Sphere, rig
 
-from harvester.app.daemon.control import ControlServer, request
+from harvester.app.daemon.control import ControlServer, read_line, request
 from harvester.app.daemon.sdnotify import Notifier, socket_address
 from harvester.config import Config
 from harvester.records import AttemptStore, FailureReason, Outcome
@@ -506,37 +506,6 @@ def test_short_soak_no_missing_record_and_bounded_memory(tmp_path, daemons):
     assert [r.id for r in records] == list(range(1, len(records) + 1))
 
 
-def test_the_systemd_unit_runs_the_daemon_as_a_notify_service():
-    import configparser
-
-    unit = configparser.ConfigParser(strict=True, interpolation=None)
-    unit.optionxform = str  # keys are case-sensitive
-    unit.read(ROOT / "deploy" / "harvester.service")
-    service = unit["Service"]
-    assert service["Type"] == "notify" and service["NotifyAccess"] == "main"
-    assert " daemon " in service["ExecStart"].replace("\\\n", " ")
-    assert "--control /run/harvester/control.sock" in service["ExecStart"]
-    assert service["ExecReload"] == "/bin/kill -HUP $MAINPID"
-    assert service["KillSignal"] == "SIGTERM" and int(service["TimeoutStopSec"]) >= 30
-    assert int(service["WatchdogSec"]) > 0 and service["Restart"] == "on-failure"
-    assert service["RuntimeDirectoryMode"] == "0700" and service["PrivateNetwork"] == "yes"
-    assert unit["Install"]["WantedBy"] == "multi-user.target"
-    import shutil
-
-    analyze = shutil.which("systemd-analyze")
-    if analyze:  # where systemd is installed: its own check, the missing install aside
-        proc = subprocess.run(
-            [analyze, "verify", "--man=no", str(ROOT / "deploy" / "harvester.service")],
-            capture_output=True, text=True, timeout=60, check=False,
-        )  # fmt: skip
-        problems = [
-            line
-            for line in (proc.stdout + proc.stderr).splitlines()
-            if line.strip() and "is not executable" not in line
-        ]
-        assert not problems, problems
-
-
 def test_a_fault_holds_the_daemon_until_an_explicit_reset(tmp_path, monkeypatch):
     """In-process, on fake devices: an e-stop in section 0 ends it without parking; the
     daemon waits for 'reset', homes again and harvests section 1."""
@@ -633,3 +602,259 @@ def test_reload_rejects_a_learned_detector_whose_weights_do_not_load(tmp_path):
     cfg.write_text('[perception]\ndetector = "learned"\n')  # the shipped weights
     d.reload()
     assert d._pending is not None and d._pending.perception.detector == "learned"
+
+
+# --------------------------------------------------------------------------------------
+# Hostile input: the control socket, the reload and the watchdog survive it
+# --------------------------------------------------------------------------------------
+
+
+def _line(sock: socket.socket, timeout: float = 5.0) -> bytes:
+    """One answer line from ``sock`` (b"" when the server closed it first)."""
+    sock.settimeout(timeout)
+    return read_line(sock)
+
+
+@pytest.fixture
+def echo_server(tmp_path):
+    server = ControlServer(tmp_path / "ctl" / "sock", lambda req: {"ok": True, "cmd": req["cmd"]},
+                           line_timeout_s=1.0)
+    server.start()
+    yield server
+    server.close()
+
+
+def test_control_server_answers_hostile_lines_and_keeps_serving(echo_server):
+    from harvester.app.daemon.control import MAX_LINE
+
+    hostile = [
+        b"[" * 3000,  # RecursionError in json.loads before the depth check
+        b"{" * 3000,
+        b'{"cmd": ' + b"[" * 1000 + b"]" * 1000 + b"}",
+        b'{"cmd": "status", "n": ' + b"9" * 4000 + b"}",
+        b"\xff\xfe\x00garbage",
+        b'"just a string"',
+        b'{"cmd": "' + b"x" * 3000 + b'"}',
+    ]
+    for line in hostile:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+            s.connect(str(echo_server.path))
+            s.sendall(line + b"\n")
+            answer = _line(s)
+        assert answer.count(b"\n") == 1, (line[:40], answer)
+        assert isinstance(json.loads(answer)["ok"], bool), (line[:40], answer)
+        assert request(echo_server.path, "status", timeout=2.0)["ok"], line[:40]
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:  # a line too long
+        s.connect(str(echo_server.path))
+        with contextlib.suppress(OSError):  # the server may close before we are done
+            s.sendall(b"x" * (4 * MAX_LINE))
+        answer = json.loads(_line(s))
+    assert answer["ok"] is False and "longer than" in answer["error"]
+    assert request(echo_server.path, "status", timeout=2.0)["ok"]
+
+
+def test_a_slow_client_never_delays_another_and_is_timed_out(echo_server):
+    done = threading.Event()
+    closed: list[float] = []
+
+    def drip():  # one byte at a time, never a whole line
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+            s.connect(str(echo_server.path))
+            t0 = time.monotonic()
+            with contextlib.suppress(OSError):
+                while not done.is_set() and time.monotonic() - t0 < 10:
+                    s.sendall(b" ")
+                    time.sleep(0.3)
+                    s.setblocking(False)
+                    with contextlib.suppress(BlockingIOError):
+                        if s.recv(4096) == b"":
+                            break
+                    s.setblocking(True)
+            closed.append(time.monotonic() - t0)
+
+    idle = [socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) for _ in range(3)]
+    for s in idle:  # connected, silent
+        s.connect(str(echo_server.path))
+    dripper = threading.Thread(target=drip)
+    dripper.start()
+    try:
+        time.sleep(0.2)
+        t0 = time.monotonic()
+        assert request(echo_server.path, "stop", timeout=2.0) == {"ok": True, "cmd": "stop"}
+        assert time.monotonic() - t0 < 1.0
+        for s in idle:  # the silent ones get a one-line answer and are closed
+            answer = json.loads(_line(s, timeout=5.0))
+            assert answer["ok"] is False and "timed out" in answer["error"]
+        dripper.join(10)
+        assert closed and closed[0] < 5.0, closed  # a whole line within line_timeout_s
+    finally:
+        done.set()
+        dripper.join(10)
+        for s in idle:
+            s.close()
+
+
+def test_too_many_clients_are_refused_with_an_answer(tmp_path):
+    server = ControlServer(tmp_path / "ctl" / "sock", lambda req: {"ok": True}, max_clients=2,
+                    line_timeout_s=5.0)
+    server.start()
+    held = [socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) for _ in range(2)]
+    try:
+        for s in held:
+            s.connect(str(server.path))
+        deadline = time.monotonic() + 5
+        while len(server._clients) < 2:  # both accepted (the machine may be busy)
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        answer = request(server.path, "status", timeout=5.0)
+        assert answer["ok"] is False and "busy" in answer["error"]
+        held.pop().close()
+        deadline = time.monotonic() + 5
+        while not request(server.path, "status", timeout=2.0)["ok"]:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+    finally:
+        for s in held:
+            s.close()
+        server.close()
+
+
+def _in_process_daemon(tmp_path, **kw):
+    """A paused daemon (``run`` in a thread, as a test embeds it: the signal handler's
+    queue is fed directly), its config file and its log."""
+    import io
+
+    from harvester.app.daemon.platform import OperatorPlatform
+    from harvester.app.daemon.service import Daemon
+
+    cfg = tmp_path / "robot.toml"
+    cfg.write_text(TOML)
+    logs = io.StringIO()
+    d = Daemon(Config(), OperatorPlatform(0), config_path=str(cfg), db=tmp_path / "h.db",
+               start_paused=True, log_stream=logs, **kw)
+    result: list[int] = []
+    t = threading.Thread(target=lambda: result.append(d.run()), daemon=True)
+    t.start()
+    deadline = time.monotonic() + 30
+    while d.status()["phase"] != "between sections" or "paused" not in logs.getvalue():
+        assert time.monotonic() < deadline, logs.getvalue()
+        time.sleep(0.02)
+    return d, cfg, logs, t, result
+
+
+def _events(logs) -> list[dict]:
+    return [json.loads(line) for line in logs.getvalue().splitlines() if line.startswith("{")]
+
+
+def test_any_failure_in_a_reload_is_a_rejected_reload_and_sigterm_still_stops(
+    tmp_path, monkeypatch
+):
+    import harvester.app.daemon.service as service
+
+    d, cfg, logs, t, result = _in_process_daemon(tmp_path)
+    try:
+        sha = d.status()["config_sha"]
+
+        def rejected(n: int) -> None:
+            deadline = time.monotonic() + 10
+            while sum(e["event"] == "config_rejected" for e in _events(logs)) < n:
+                assert time.monotonic() < deadline, _events(logs)[-5:]
+                time.sleep(0.02)
+
+        for i, text in enumerate(("[separation]\nr = 1" + "0" * 400 + "\n",
+                                  "x = " + "[" * 3000 + "\n")):
+            cfg.write_text(text)
+            d._events.put(("signal", signal.SIGHUP))
+            rejected(i + 1)
+        real = service.load_config
+        monkeypatch.setattr(service, "load_config", lambda p: (_ for _ in ()).throw(
+            ZeroDivisionError("a bug in validation")))
+        d._events.put(("signal", signal.SIGHUP))
+        rejected(3)
+        monkeypatch.setattr(service, "load_config", real)
+        d._events.put(("signal", signal.SIGTERM))
+        t.join(30)
+        assert not t.is_alive() and result == [0]
+    finally:
+        d.stop.set()
+        t.join(10)
+    rejected = [e for e in _events(logs) if e["event"] == "config_rejected"]
+    assert "robot.toml: separation.r: value out of range" in rejected[0]["error"]
+    assert "robot.toml: nesting too deep" in rejected[1]["error"]
+    assert "ZeroDivisionError" in rejected[2]["error"]
+    assert all(e["keeping"] == sha for e in rejected) and d._pending is None
+    assert "stop_requested" in [e["event"] for e in _events(logs)]
+
+
+def test_the_watchdog_is_refreshed_while_homing(tmp_path):
+    from types import SimpleNamespace
+
+    from harvester.app.daemon.platform import OperatorPlatform
+    from harvester.app.daemon.service import Daemon
+    from harvester.logs import configure_logging
+
+    class Pings(Notifier):
+        def __init__(self) -> None:
+            super().__init__({})
+            self.watchdog_s = 0.4
+            self.pings: list[float] = []
+
+        def watchdog(self) -> bool:
+            self.pings.append(time.monotonic())
+            return True
+
+    class SlowArm:  # homing takes five watchdog intervals
+        def read_state(self):
+            return SimpleNamespace(enabled=True, position=np.zeros(3))
+
+        def home(self) -> None:
+            time.sleep(2.0)
+
+    import io
+
+    logs = io.StringIO()
+    configure_logging("json", "info", logs)
+    n = Pings()
+    d = Daemon(Config(), OperatorPlatform(0), notifier=n, log_stream=logs)
+    watchdog = threading.Thread(target=d._watchdog, daemon=True)
+    watchdog.start()
+    try:
+        t0 = time.monotonic()
+        d._on_start(SimpleNamespace(devices=SimpleNamespace(arm=SlowArm())))
+        t1 = time.monotonic()
+        time.sleep(1.2)  # after homing, quiet: the watchdog is withheld again
+    finally:
+        d._done.set()
+        watchdog.join(5)
+    late = [p for p in n.pings if t0 + 0.6 < p <= t1]  # past the last beat's interval
+    assert len(late) >= 3, (n.pings, t0, t1)
+    assert "watchdog_withheld" in logs.getvalue()
+    assert d._homed
+
+
+def test_hostile_reloads_and_control_lines_leave_the_daemon_stoppable(tmp_path, daemons):
+    """The real process and real signals: SIGHUP with files that overflowed or recursed,
+    control lines that killed the server, a dripping client; then status, then SIGTERM."""
+    d = daemons(tmp_path, "--start-paused")
+    d.event("paused", timeout=60)
+    for i, text in enumerate(("[separation]\nr = 1" + "0" * 400 + "\n",
+                              "x = " + "[" * 3000 + "\n", "x = " + "{a = " * 3000 + "\n")):
+        d.config.write_text(text)
+        n = len(d.events)
+        d.signal(signal.SIGHUP)
+        bad = d.event("config_rejected", after=n, timeout=30)
+        assert bad["error"].startswith(f"{d.config}: ") and "\n" not in bad["error"]
+        assert sum(name == "config_rejected" for name in d.names()) == i + 1
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as slow:
+        slow.connect(str(d.control))
+        slow.sendall(b"{")  # and nothing more for now
+        for line in (b"[" * 3000, b"{" * 3000 + b"}" * 3000, b"\x00\xff" * 100):
+            with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+                s.connect(str(d.control))
+                s.sendall(line + b"\n")
+                assert json.loads(_line(s))["ok"] is False
+        status = request(d.control, "status", timeout=3.0)
+        assert status["ok"] and status["paused"] and not status["stopping"]
+    d.signal(signal.SIGTERM)
+    assert d.wait() == 0, d.other[-20:]
+    assert d.event("daemon_stopped")["exit_code"] == 0

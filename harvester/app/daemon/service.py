@@ -13,14 +13,17 @@ It harvests plant sections one after another: harvest the section (one
   longest step that does not move (a gripper wait, ``harvest.sensor_timeout_s``, or one
   perception pass).
 * SIGHUP: the configuration file is read again and checked at once; a bad file is rejected
-  with a logged error and the old configuration kept. A good one applies between attempts
-  (at the next ``detect``) when it changes only sections no device depends on
-  (:data:`LIVE_SECTIONS`), else from the next section: never in the middle of an attempt,
-  and never under devices built with the old one (the backend builds the devices of each
-  section from the configuration).
+  with a logged error and the old configuration kept (so is a reload that fails in any
+  other way: the signal path survives everything, SIGTERM still stops). A good one
+  applies between attempts (at the next ``detect``) when it changes only sections no
+  device depends on (:data:`LIVE_SECTIONS`), else from the next section: never in the
+  middle of an attempt, and never under devices built with the old one (the backend
+  builds the devices of each section from the configuration).
 * systemd: ``READY=1`` once serving, ``STATUS=...`` as it goes, ``RELOADING=1`` around a
   reload, ``STOPPING=1`` on a stop, and ``WATCHDOG=1`` at half ``WATCHDOG_USEC`` while the
-  harvest loop shows signs of life (see :mod:`harvester.app.daemon.sdnotify`).
+  harvest loop shows signs of life: a state entry or a motion within the interval, a wait
+  for the platform, a pause or a reset, or a homing under way (for at most
+  :data:`HOMING_ALLOWANCE_S`); see :mod:`harvester.app.daemon.sdnotify`.
 * Start-up: the database is opened and checked, attempts a crash or a power loss left
   ``in_progress`` are marked ``interrupted``, and the arm is homed before any other motion.
 * Control: a Unix socket (JSON lines; :mod:`harvester.app.daemon.control`) with ``status``,
@@ -44,6 +47,7 @@ import sqlite3
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
 
@@ -52,7 +56,8 @@ import numpy as np
 from harvester.app.daemon.control import ControlError, ControlServer
 from harvester.app.daemon.platform import Platform, Section
 from harvester.app.daemon.sdnotify import Notifier
-from harvester.config import Config, ConfigError, config_to_toml, load_config
+from harvester.config import Config, config_to_toml, load_config
+from harvester.errors import UserError
 from harvester.hardware import HardwareError
 from harvester.logs import configure_logging, get_logger
 from harvester.records import AttemptStore, RecordsError
@@ -63,6 +68,10 @@ COMMANDS = ("status", "pause", "resume", "stop", "next", "reset")
 #: section from the others): a reload that changes only these applies between attempts,
 #: in the middle of a section; any other change applies from the next section.
 LIVE_SECTIONS = ("separation", "roi", "perception", "harvest", "logging")
+
+#: Homing counts as a sign of life for the watchdog for at most this long, s (the serial
+#: arm's own homing timeout is 60 s): a homing that hangs longer lets systemd restart us.
+HOMING_ALLOWANCE_S = 120.0
 
 
 def live_change(old: Config, new: Config) -> bool:
@@ -128,6 +137,7 @@ class Daemon:
         self._reset = threading.Event()
         self._beat = time.monotonic()
         self._waiting = False
+        self._homing_since: float | None = None  # while the arm homes: a sign of life
         self._homed = False
         self._marked: list[int] = []
         self._started = time.monotonic()
@@ -312,7 +322,8 @@ class Daemon:
             reason = "after an interrupted attempt" if self._marked else "start-up"
             reason = "after a fault" if self._status.get("fault_seen") else reason
             self.log.info("homing", reason=reason)
-            arm.home()
+            with self._homing():
+                arm.home()
             self._homed = True
             self.log.info("homed", joints=np.round(arm.read_state().position, 4).tolist())
         except HardwareError as exc:  # the machine's idle state meets it again: fault
@@ -363,7 +374,8 @@ class Daemon:
         except (StageAbort, StopRequested) as exc:
             self.log.warning("park_move_refused", detail=str(exc), action="homing instead")
             try:
-                ctx.devices.arm.home()
+                with self._homing():
+                    ctx.devices.arm.home()
             except HardwareError as err:
                 self.log.error("park_failed", error=str(err))
                 return
@@ -376,6 +388,17 @@ class Daemon:
             joints=np.round(state.position, 4).tolist(),
             tool=np.round(ctx.kinematics.fk(np.asarray(state.position)), 4).tolist(),
         )
+
+    @contextlib.contextmanager
+    def _homing(self) -> Iterator[None]:
+        """A homing under way is a sign of life (it can take longer than the watchdog's
+        interval), up to :data:`HOMING_ALLOWANCE_S`."""
+        self._homing_since = time.monotonic()
+        try:
+            yield
+        finally:
+            self._homing_since = None
+            self._beat = time.monotonic()
 
     # ------------------------------------------------------------------ pause, stop, reload
 
@@ -414,7 +437,11 @@ class Daemon:
         self.notifier.stopping(status=f"stopping ({reason})")
 
     def reload(self) -> None:
-        """Read and check the configuration file again; keep the old one if it is bad."""
+        """Read and check the configuration file again; keep the old one if it is bad.
+
+        Whatever goes wrong in reading and checking it (a bad file is a ``ConfigError``,
+        but a bug in a check must not be worse) is a rejected reload: the old
+        configuration stays and the caller, the signal path, goes on."""
         self.notifier.reloading()
         try:
             if self.config_path is None:
@@ -426,19 +453,22 @@ class Daemon:
                     from harvester.perception.pipeline import make_detector
 
                     make_detector(new.perception)
-            except (ConfigError, ValueError) as exc:
+                sha, applies = config_digest(new), live_change(self.config, new)
+            except Exception as exc:
+                error = str(exc) if isinstance(exc, UserError) else (
+                    f"{self.config_path}: {type(exc).__name__}: {exc}")
                 self.log.error(
-                    "config_rejected", error=str(exc), keeping=config_digest(self.config)
+                    "config_rejected",
+                    error=" ".join(error.split()),  # one line, whatever the error says
+                    keeping=config_digest(self.config),
                 )
                 return
             with self._lock:
                 self._pending = new
             self.log.info(
                 "config_reload_scheduled",
-                config_sha=config_digest(new),
-                applies="between attempts"
-                if live_change(self.config, new)
-                else "from the next section",
+                config_sha=sha,
+                applies="between attempts" if applies else "from the next section",
             )
         finally:
             self.notifier.ready(status=self._status["phase"])
@@ -491,18 +521,27 @@ class Daemon:
             kind, value = self._events.get()
             if kind == "quit":
                 return
-            name = signal.Signals(value).name
-            if value in (signal.SIGTERM, signal.SIGINT):
-                self.request_stop(name)
-            elif value == signal.SIGHUP:
-                self.log.info("signal", signal=name)
-                self.reload()
+            try:  # nothing a reload meets may end this thread: SIGTERM must still work
+                name = signal.Signals(value).name
+                if value in (signal.SIGTERM, signal.SIGINT):
+                    self.request_stop(name)
+                elif value == signal.SIGHUP:
+                    self.log.info("signal", signal=name)
+                    self.reload()
+            except Exception as exc:
+                with contextlib.suppress(Exception):
+                    self.log.error("signal_handling_failed", error=repr(exc))
 
     def _watchdog(self) -> None:
         limit = float(self.notifier.watchdog_s or 0.0)
         missed = False
         while not self._done.wait(limit / 2.0):
-            alive = self._waiting or time.monotonic() - self._beat < limit
+            now, homing = time.monotonic(), self._homing_since
+            alive = (
+                self._waiting
+                or now - self._beat < limit
+                or (homing is not None and now - homing < HOMING_ALLOWANCE_S)
+            )
             if alive:
                 self.notifier.watchdog()
                 missed = False
