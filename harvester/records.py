@@ -1,19 +1,28 @@
 """Attempt records in a local SQLite database (DESIGN.md sec. 6).
 
-Every attempt is written as it happens, one committed transaction per event, in WAL mode,
-so a crash or power loss loses at most the event being written. An attempt left
+Every attempt is written as it happens, one committed transaction per event, in WAL mode
+with ``synchronous=FULL``: a commit returns only once the write-ahead log is on disk, so a
+crash or power loss loses at most the event being written. An attempt left
 ``in_progress`` by a crash is marked ``interrupted`` by :meth:`AttemptStore.mark_interrupted`
 when the controller starts again.
 
 Failure reasons are named (:class:`FailureReason`); where one corresponds to a category of
 the paper's Table 2 it carries that category (``paper_category``), so field logs can be
 compared with the paper.
+
+Opening a database changes nothing until it is known to be ours: a missing or empty file
+is initialised; any other must be an SQLite file with this schema's tables and version row
+that passes ``PRAGMA quick_check``. Anything else (another program's database, a newer
+schema, a damaged or truncated file, a read-only file or folder when writing) is a
+:class:`RecordsError` naming the file, and the file is left as it was.
+``AttemptStore(path, readonly=True)`` reads an existing database without writing to it.
 """
 
 from __future__ import annotations
 
 import enum
 import json
+import os
 import sqlite3
 import time
 from collections.abc import Iterator, Mapping
@@ -24,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from harvester.errors import DataError
 from harvester.stages import RECORDED_STAGES
 
 SCHEMA_VERSION = 1
@@ -56,6 +66,8 @@ class FailureReason(enum.Enum):
     EMERGENCY_STOP = "emergency_stop"
     INTERRUPTED = "interrupted"
     OPERATOR_ABORT = "operator_abort"  # the engineer aborted the attempt (debug mode)
+    BAD_FRAME = "bad_frame"  # a camera frame that could not be used (FrameError): aborted
+    CONTROLLER_ERROR = "controller_error"  # an unexpected exception (a bug): fault
 
     @property
     def paper_category(self) -> str | None:
@@ -116,8 +128,13 @@ CREATE TABLE IF NOT EXISTS stages (
 """
 
 
-class RecordsError(RuntimeError):
-    """The database cannot be used (another schema version, not a database); names it."""
+#: The tables of the schema (all of them must be there).
+TABLES = frozenset({"meta", "runs", "attempts", "stages"})
+
+
+class RecordsError(DataError):
+    """The database cannot be used (not ours, another schema version, damaged, not
+    writable); one line naming the file."""
 
 
 def _json(value: Any) -> str:
@@ -161,26 +178,112 @@ class AttemptRecord:
 class AttemptStore:
     """The attempt database. One per process; not shared between threads."""
 
-    def __init__(self, path: str | Path, clock: Any = time.time) -> None:
+    def __init__(
+        self, path: str | Path, clock: Any = time.time, *, readonly: bool = False
+    ) -> None:
         self.path = str(path)
+        self.readonly = readonly
         self._clock = clock
+        file = Path(path)
+        fresh = not file.exists() or (file.is_file() and file.stat().st_size == 0)
+        if readonly and fresh:
+            raise RecordsError(f"{self.path}: no such attempt database")
+        if not readonly:
+            self._check_writable(file, fresh)
+        self._db = self._connect(file, readonly, fresh)
         try:
-            self._db = sqlite3.connect(self.path, isolation_level=None)
-            self._db.execute("PRAGMA journal_mode=WAL")
-            self._db.execute("PRAGMA synchronous=NORMAL")
-            self._db.execute("PRAGMA foreign_keys=ON")
-            self._db.executescript(_SCHEMA)
-            row = self._db.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
+            if self._inspect() is None:  # an SQLite file without any table: ours to set up
+                if readonly:
+                    raise RecordsError(f"{self.path}: an empty database, no attempts recorded")
+                fresh = True
+            if not readonly:
+                self._db.execute("PRAGMA journal_mode=WAL")
+                self._db.execute("PRAGMA synchronous=FULL")
+                self._db.execute("PRAGMA foreign_keys=ON")
+                if fresh:
+                    self._db.executescript(
+                        "BEGIN IMMEDIATE;" + _SCHEMA + "INSERT OR IGNORE INTO meta (key, value)"
+                        f" VALUES ('schema_version', '{SCHEMA_VERSION}'); COMMIT;"
+                    )
+                    self._inspect()
+        except sqlite3.DatabaseError as exc:
+            self._db.close()
+            raise RecordsError(f"{self.path}: not a usable attempt database ({exc})") from None
+        except RecordsError:
+            self._db.close()
+            raise
+
+    def _check_writable(self, file: Path, fresh: bool) -> None:
+        """Refuse, before SQLite touches anything, what cannot be written: a folder, a
+        read-only file, a folder where the database (or its ``-wal``, ``-shm``) cannot be
+        created."""
+        if file.is_dir():
+            raise RecordsError(f"{self.path}: a folder, not an attempt database")
+        folder = file.parent
+        if not folder.is_dir():
+            raise RecordsError(f"{self.path}: no such folder {folder}")
+        if not fresh and not os.access(file, os.W_OK):
+            raise RecordsError(f"{self.path}: read-only: cannot record attempts in it")
+        if not os.access(folder, os.W_OK | os.X_OK):
+            raise RecordsError(
+                f"{self.path}: the folder {folder} is read-only (the database and its "
+                "-wal and -shm files must be writable there)"
+            )
+
+    def _connect(self, file: Path, readonly: bool, fresh: bool) -> sqlite3.Connection:
+        uri = file.absolute().as_uri()
+        try:
+            if not readonly:  # "rwc" only for a new file: never create one by accident
+                return sqlite3.connect(
+                    f"{uri}?mode={'rwc' if fresh else 'rw'}", uri=True, isolation_level=None
+                )
+            try:
+                db = sqlite3.connect(f"{uri}?mode=ro", uri=True, isolation_level=None)
+                db.execute("SELECT count(*) FROM sqlite_master").fetchone()
+            except sqlite3.OperationalError:
+                # A WAL database in a folder we cannot write: with no -wal file beside it
+                # nothing is being written (a writer keeps one while it is open).
+                if Path(f"{file}-wal").exists():
+                    raise
+                db = sqlite3.connect(f"{uri}?mode=ro&immutable=1", uri=True,
+                                     isolation_level=None)
+            db.execute("PRAGMA query_only=ON")
+            return db
         except sqlite3.DatabaseError as exc:
             raise RecordsError(f"{self.path}: not a usable attempt database ({exc})") from None
-        if row is None:
-            self._db.execute(
-                "INSERT INTO meta (key, value) VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),)
-            )
-        elif int(row[0]) != SCHEMA_VERSION:
+
+    def _inspect(self) -> int | None:
+        """The schema version of the open database (``None``: no table at all), after
+        checking that it is ours and undamaged; reads only."""
+        names = {
+            r[0] for r in self._db.execute("SELECT name FROM sqlite_master WHERE type='table'")
+        }
+        if not names:
+            return None
+        try:
+            row = self._db.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
+        except sqlite3.OperationalError:
+            row = None
+        if row is None or not str(row[0]).isdigit():
+            shown = ", ".join(sorted(names)[:5]) + (", ..." if len(names) > 5 else "")
             raise RecordsError(
-                f"{self.path}: schema version {row[0]}, this controller writes {SCHEMA_VERSION}"
+                f"{self.path}: not an attempt database (tables {shown}, no schema version): "
+                "left unchanged"
             )
+        version = int(row[0])
+        if version != SCHEMA_VERSION:
+            newer = " (written by a newer controller)" if version > SCHEMA_VERSION else ""
+            raise RecordsError(
+                f"{self.path}: schema version {version}, this controller writes "
+                f"{SCHEMA_VERSION}{newer}: left unchanged"
+            )
+        missing = TABLES - names
+        if missing:
+            raise RecordsError(f"{self.path}: damaged: no table {', '.join(sorted(missing))}")
+        check = self._db.execute("PRAGMA quick_check").fetchone()[0]
+        if check != "ok":
+            raise RecordsError(f"{self.path}: damaged: {check}")
+        return version
 
     # ---------------------------------------------------------------- writing
 
@@ -299,6 +402,12 @@ class AttemptStore:
     # ---------------------------------------------------------------- reading
 
     def attempts(self, run_id: int | None = None) -> list[AttemptRecord]:
+        try:
+            return self._attempts(run_id)
+        except sqlite3.DatabaseError as exc:
+            raise RecordsError(f"{self.path}: cannot be read ({exc})") from None
+
+    def _attempts(self, run_id: int | None) -> list[AttemptRecord]:
         query = (
             "SELECT id, run_id, target_id, target, started_at, ended_at, outcome, failure_reason,"
             " failure_stage, manipulation_time_s, occupancy, plan FROM attempts"

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
+import shutil
 import sqlite3
 import subprocess
 import sys
@@ -93,3 +96,141 @@ def test_killed_process_loses_nothing_and_restart_marks_interrupted(tmp_path):
         assert second.outcome is Outcome.INTERRUPTED and second.failure_reason == "interrupted"
         assert second.stages["bottom"].outcome is Outcome.SUCCESS
         assert store.mark_interrupted() == []
+
+
+# ----- what is not ours is refused, and left as it was ---------------------------------------
+
+
+def _foreign(path):
+    con = sqlite3.connect(path)
+    con.execute("CREATE TABLE notes (id INTEGER PRIMARY KEY, text TEXT)")
+    con.execute("INSERT INTO notes (text) VALUES ('not yours')")
+    con.commit()
+    con.close()
+    return path.read_bytes()
+
+
+def _store_with_rows(path, n=300):
+    with AttemptStore(path) as store:
+        run = store.start_run("sim", "paper")
+        for i in range(n):
+            a = store.start_attempt(run, i, {"centre": [0.1, 0.4, 0.3], "pad": "x" * 200})
+            store.finish_attempt(a, Outcome.SUCCESS, manipulation_time_s=1.0)
+    return path
+
+
+def test_records_error_is_a_one_line_data_error():
+    from harvester.errors import DataError, UserError
+
+    assert issubclass(RecordsError, DataError) and issubclass(RecordsError, UserError)
+
+
+def test_a_foreign_sqlite_file_is_refused_and_not_changed(tmp_path):
+    db = tmp_path / "other.db"
+    before = _foreign(db)
+    for readonly in (False, True):
+        with pytest.raises(RecordsError, match=r"other\.db: not an attempt database"):
+            AttemptStore(db, readonly=readonly)
+    assert db.read_bytes() == before  # no tables added, still in rollback-journal mode
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["other.db"]
+    con = sqlite3.connect(db)
+    assert con.execute("PRAGMA journal_mode").fetchone()[0] == "delete"
+    assert [r[0] for r in con.execute("SELECT name FROM sqlite_master")] == ["notes"]
+
+
+def test_a_future_schema_is_refused_without_writing(tmp_path):
+    db = tmp_path / "h.db"
+    AttemptStore(db).close()
+    con = sqlite3.connect(db)
+    con.execute("UPDATE meta SET value = '2' WHERE key = 'schema_version'")
+    con.commit()
+    con.close()
+    before = db.read_bytes()
+    with pytest.raises(RecordsError, match=r"schema version 2, .* newer controller"):
+        AttemptStore(db)
+    assert db.read_bytes() == before
+
+
+def test_a_truncated_database_is_refused(tmp_path):
+    db = _store_with_rows(tmp_path / "h.db")
+    data = db.read_bytes()
+    assert len(data) > 40_000
+    db.write_bytes(data[: len(data) // 2])
+    with pytest.raises(RecordsError, match=r"h\.db: (damaged|not a usable)"):
+        AttemptStore(db)
+    with pytest.raises(RecordsError, match=r"h\.db: (damaged|not a usable)"):
+        AttemptStore(db, readonly=True)
+    tiny = tmp_path / "tiny.db"
+    tiny.write_bytes(data[:50])
+    with pytest.raises(RecordsError, match=r"tiny\.db: not a usable attempt database"):
+        AttemptStore(tiny)
+
+
+def test_an_empty_file_is_initialised(tmp_path):
+    db = tmp_path / "h.db"
+    db.touch()
+    with AttemptStore(db) as store:
+        assert store.attempts() == []
+    with AttemptStore(db, readonly=True) as store:
+        assert store.attempts() == []
+
+
+def test_commits_are_synchronous_full(tmp_path):
+    with AttemptStore(tmp_path / "h.db") as store:
+        assert store._db.execute("PRAGMA synchronous").fetchone()[0] == 2  # FULL
+        assert store._db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+
+
+def test_readonly_reads_without_writing(tmp_path):
+    with pytest.raises(RecordsError, match=r"none\.db: no such attempt database"):
+        AttemptStore(tmp_path / "none.db", readonly=True)
+    assert not (tmp_path / "none.db").exists()
+    db = _store_with_rows(tmp_path / "h.db", 3)
+    before = db.read_bytes()
+    with AttemptStore(db, readonly=True) as store:
+        assert len(store.attempts()) == 3
+        with pytest.raises(sqlite3.OperationalError, match="readonly"):
+            store.start_run("sim", "paper")
+    assert db.read_bytes() == before
+
+
+@contextlib.contextmanager
+def read_only(path):
+    """``path`` made read-only for this process: by its mode, or (root ignores modes) by
+    the immutable attribute."""
+    if os.geteuid() != 0:
+        mode = path.stat().st_mode
+        path.chmod(0o555 if path.is_dir() else 0o444)
+        try:
+            yield
+        finally:
+            path.chmod(mode)
+        return
+    if shutil.which("chattr") is None or subprocess.run(
+        ["chattr", "+i", str(path)], capture_output=True
+    ).returncode:
+        pytest.skip("root, and no immutable attribute here")
+    try:
+        yield
+    finally:
+        subprocess.run(["chattr", "-i", str(path)], check=True)
+
+
+def test_a_read_only_file_or_folder_is_refused_for_writing_but_can_be_read(tmp_path):
+    folder = tmp_path / "ro"
+    folder.mkdir()
+    db = _store_with_rows(folder / "h.db", 2)
+    with read_only(db):
+        with pytest.raises(RecordsError, match=r"h\.db: read-only"):
+            AttemptStore(db)
+        with AttemptStore(db, readonly=True) as store:
+            assert len(store.attempts()) == 2
+    for name in ("h.db-wal", "h.db-shm"):
+        (folder / name).unlink(missing_ok=True)
+    with read_only(folder):
+        with pytest.raises(RecordsError, match=r"folder .*ro is read-only"):
+            AttemptStore(db)
+        with pytest.raises(RecordsError, match=r"folder .*ro is read-only"):
+            AttemptStore(folder / "new.db")
+        with AttemptStore(db, readonly=True) as store:  # no -shm can be made: immutable
+            assert len(store.attempts()) == 2

@@ -7,11 +7,14 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from harvester.errors import DataError
+
 
 @contextmanager
 def png_figure(path: str | Path, figsize: tuple[float, float], dpi: int = 100) -> Iterator[Any]:
     """A matplotlib figure that is laid out and written to ``path`` as PNG when the block
-    ends without an error, and closed either way."""
+    ends without an error, and closed either way; a file that cannot be written is a
+    :class:`~harvester.errors.DataError` naming it."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -21,6 +24,9 @@ def png_figure(path: str | Path, figsize: tuple[float, float], dpi: int = 100) -
     try:
         yield fig
         fig.tight_layout()
-        fig.savefig(Path(path), format="png")
+        try:
+            fig.savefig(Path(path), format="png")
+        except OSError as exc:
+            raise DataError(f"{path}: cannot write the picture: {exc.strerror or exc}") from None
     finally:
         plt.close(fig)

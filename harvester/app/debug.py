@@ -423,7 +423,7 @@ class Debugger:
 
 
 def add_subcommands(sub: Any) -> None:
-    import argparse
+    from harvester.app.cli.options import add_config, add_cultivar, add_policy, add_seed
 
     p = sub.add_parser(
         "debug",
@@ -432,19 +432,21 @@ def add_subcommands(sub: Any) -> None:
         "it pauses and shows the state, the target, its block grid, the plan and the path. "
         "'help' at the prompt lists the commands.",
     )
-    p.add_argument("--config", metavar="FILE", default=argparse.SUPPRESS)
+    add_config(p)
     p.add_argument("--backend", help="hardware backend (default: backend.name, 'sim')")
-    p.add_argument("--cultivar", default="murano", help="simulated cultivar profile")
-    p.add_argument("--seed", type=int, default=1, help="simulated scene seed")
-    p.add_argument("--policy", default="paper", choices=("paper", "none"))
+    add_cultivar(p)
+    add_seed(p)
+    add_policy(p)
     p.add_argument("--db", default="harvest.db", help="attempt database (SQLite)")
     p.add_argument("--pictures", default=".", metavar="DIR", help="where 'save' writes")
     p.set_defaults(func=_debug_command)
 
 
 def _debug_command(args: Any, config: Any) -> int:
+    from harvester.app.cli.options import output_dir
     from harvester.app.compose import load_backend, run_harvest
     from harvester.logs import configure_logging
+    from harvester.records import AttemptStore
 
     try:
         import readline  # noqa: F401 - line editing and history at the prompt
@@ -452,20 +454,22 @@ def _debug_command(args: Any, config: Any) -> int:
         pass
     configure_logging(config.logging.format, config.logging.level, sys.stderr)
     backend = args.backend or config.backend.name
-    dbg = Debugger(hardware=not load_backend(backend).simulated, picture_dir=args.pictures)
+    pictures = output_dir(args.pictures, "--pictures")
+    dbg = Debugger(hardware=not load_backend(backend).simulated, picture_dir=pictures)
     print(
         f"harvester debug on {backend}"
         + (" (real hardware: every motion waits for 'go')" if dbg.hardware else "")
         + "; 'help' lists the commands",
         flush=True,
     )
+    store = AttemptStore(args.db)  # a database that is not ours: before any device
     old = signal.signal(signal.SIGINT, dbg.interrupt)
     try:
         summary = run_harvest(
             config,
             backend=backend,
             policy=args.policy,
-            db=args.db,
+            store=store,
             options={"seed": args.seed, "cultivar": args.cultivar},
             on_enter=dbg.on_enter,
             before_motion=dbg.before_motion,
@@ -474,4 +478,5 @@ def _debug_command(args: Any, config: Any) -> int:
         dbg.finish(summary)
     finally:
         signal.signal(signal.SIGINT, old)
+        store.close()
     return 0 if summary["final_state"] == "done" else 1

@@ -13,14 +13,15 @@ from typing import Any
 
 import numpy as np
 
+from harvester.errors import DataError
 from harvester.perception.roi import block_name
-from harvester.records import AttemptRecord, AttemptStore, RecordsError
+from harvester.records import AttemptRecord, AttemptStore
 
 LAYER_COLOURS = ("#d95f02", "#7570b3", "#1b9e77", "#66a61e")  # layers 1 to 4
 CALYX_BLANK = 0.2
 
 
-class PlotError(ValueError):
+class PlotError(DataError):
     """The picture cannot be drawn (no such attempt, no database); one line for the CLI."""
 
 
@@ -210,14 +211,10 @@ def draw(
 
 
 def load_attempt(db: str | Path, attempt_id: int) -> AttemptRecord:
-    path = Path(db)
-    if not path.is_file():
-        raise PlotError(f"{db}: no such attempt database")
-    try:
-        with AttemptStore(path) as store:
-            records = {r.id: r for r in store.attempts()}
-    except RecordsError as exc:
-        raise PlotError(str(exc)) from None
+    """One attempt of ``db``, read without writing to it (a missing or unusable database
+    is a ``RecordsError`` naming it)."""
+    with AttemptStore(db, readonly=True) as store:
+        records = {r.id: r for r in store.attempts()}
     if attempt_id not in records:
         known = f"{min(records)}..{max(records)}" if records else "none"
         raise PlotError(f"{db}: no attempt {attempt_id} (attempts: {known})")
@@ -255,7 +252,7 @@ def plot_attempt(record: AttemptRecord, out: str | Path) -> Path:
 
 
 def add_subcommands(sub: Any) -> None:
-    import argparse
+    from harvester.app.cli.options import add_config
 
     p = sub.add_parser("plot", help="pictures from the attempt records")
     what = p.add_subparsers(dest="plot_command", required=True, metavar="WHAT")
@@ -265,13 +262,16 @@ def add_subcommands(sub: Any) -> None:
     a.add_argument("id", type=int, help="attempt id (see harvester report / the database)")
     a.add_argument("--out", required=True, metavar="FILE.png", help="picture to write")
     a.add_argument("--db", default="harvest.db", help="attempt database (SQLite)")
-    a.add_argument("--config", metavar="FILE", default=argparse.SUPPRESS)
+    add_config(a)
     a.set_defaults(func=_plot_attempt_command)
 
 
 def _plot_attempt_command(args: Any, config: Any) -> int:
+    from harvester.app.cli.options import output_file
+
     record = load_attempt(args.db, args.id)
-    path = plot_attempt(record, args.out)
+    out = output_file(args.out)
+    path = plot_attempt(record, out)
     if not record.plan:
         import sys
 

@@ -30,7 +30,8 @@ from typing import Any
 
 import numpy as np
 
-from harvester.records import AttemptRecord, AttemptStore, FailureReason, Outcome, RecordsError
+from harvester.errors import DataError
+from harvester.records import AttemptRecord, AttemptStore, FailureReason, Outcome
 from harvester.stages import FAILURE_STAGES, SEPARATION_STAGES
 
 #: Version of the ``harvester report --json`` object.
@@ -45,8 +46,9 @@ STAGE_TITLES = {
 }
 
 
-class ReportError(ValueError):
-    """The report cannot be made (no database, an unusable one); one line for the CLI."""
+class ReportError(DataError):
+    """The report cannot be made; one line for the CLI. (A missing or unusable database is
+    the store's :class:`~harvester.records.RecordsError`, a ``DataError`` too.)"""
 
 
 def stage_obstacles(record: AttemptRecord) -> dict[str, int]:
@@ -155,15 +157,10 @@ def _category(name: str) -> str | None:
 
 
 def load(db: str | Path, runs: list[int] | None = None) -> list[AttemptRecord]:
-    """The attempt records of ``db`` (of the given runs only, if any)."""
-    path = Path(db)
-    if not path.is_file():
-        raise ReportError(f"{db}: no such attempt database")
-    try:
-        with AttemptStore(path) as store:
-            records = store.attempts()
-    except RecordsError as exc:
-        raise ReportError(str(exc)) from None
+    """The attempt records of ``db`` (of the given runs only, if any), read without
+    writing to it; a missing or unusable database is a ``RecordsError`` naming it."""
+    with AttemptStore(db, readonly=True) as store:
+        records = store.attempts()
     if runs:
         records = [r for r in records if r.run_id in set(runs)]
     return records
@@ -263,15 +260,15 @@ def draw_success_rates(rep: dict[str, Any], path: str | Path, title: str | None 
 
 
 def add_subcommands(sub: Any) -> None:
-    import argparse
+    from harvester.app.cli.options import add_config, add_int
 
     p = sub.add_parser(
         "report",
         help="the paper's tables (Fig. 12, Tables 1 and 2) from the attempt records",
     )
-    p.add_argument("--config", metavar="FILE", default=argparse.SUPPRESS)
+    add_config(p)
     p.add_argument("--db", default="harvest.db", help="attempt database (SQLite)")
-    p.add_argument("--run", type=int, action="append", help="only this run (repeatable)")
+    add_int(p, "--run", many=True, help="only this run (repeatable)")
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
     p.add_argument("--png", metavar="FILE", help="also draw the success rates as a bar chart")
     p.set_defaults(func=_report_command)
@@ -280,13 +277,17 @@ def add_subcommands(sub: Any) -> None:
 def _report_command(args: Any, config: Any) -> int:
     import json
 
-    rep = compute(load(args.db, args.run))
+    from harvester.app.cli.options import output_file
+
+    records = load(args.db, args.run)
+    png = output_file(args.png, "--png") if args.png else None
+    rep = compute(records)
     if args.json:
         print(json.dumps(rep, sort_keys=True))
     else:
         print(format_report(rep, f"harvest report: {args.db}"))
-    if args.png:
-        path = draw_success_rates(rep, args.png)
+    if png is not None:
+        path = draw_success_rates(rep, png)
         if not args.json:
             print(f"\nsuccess-rate chart: {path}")
     return 0

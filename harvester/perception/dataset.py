@@ -26,12 +26,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from harvester.errors import DataError
+
 DATASET_FORMAT = "harvester-berry-instances"
 DATASET_VERSION = 1
 
 
 
-class DatasetError(ValueError):
+class DatasetError(DataError):
     """A dataset folder that cannot be read, naming the file and the problem."""
 
 

@@ -32,6 +32,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from harvester.errors import DataError, UserError
 from harvester.hardware import RGBDFrame
 from harvester.perception.detector import Detection
 
@@ -47,7 +48,7 @@ WEIGHTS_FORMAT = "harvester-berrynet"
 WEIGHTS_VERSION = 1
 
 
-class WeightsError(ValueError):
+class WeightsError(DataError):
     """A weights file that cannot be used (missing, corrupt or of another format)."""
 
 
@@ -237,7 +238,7 @@ def pick_device(name: str = "auto") -> str:
     if name == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
     if name == "cuda" and not torch.cuda.is_available():
-        raise ValueError("perception.detector_device: 'cuda' asked for but no CUDA device")
+        raise UserError("perception.detector_device: 'cuda' asked for but no CUDA device")
     return name
 
 

@@ -17,7 +17,9 @@ import sys
 
 import numpy as np
 
+from harvester.app.cli.options import add_config, add_cultivar, add_seed, output_file
 from harvester.config import Config
+from harvester.errors import DataError
 from harvester.hardware import Devices
 
 
@@ -50,6 +52,7 @@ def _extrinsics(args: argparse.Namespace, config: Config) -> int:
     from calibration.fit import rotation_angle
     from calibration.routine import CalibrationFailed, run_extrinsics
 
+    out = output_file(args.out)  # before the arm moves through its poses
     devices = _devices(args, config)
     try:
         result = run_extrinsics(devices, config, progress=_progress)
@@ -76,7 +79,11 @@ def _extrinsics(args: argparse.Namespace, config: Config) -> int:
         print(f"not saved: the residual RMS {1000 * result.rms:.3f} mm exceeds the tolerance "
               f"{1000 * result.tolerance:.2f} mm", file=sys.stderr)
         return 1
-    path = save_calibration(cal, args.out)
+    try:
+        path = save_calibration(cal, out)
+    except OSError as exc:
+        raise DataError(f"--out {out}: cannot write the calibration: "
+                        f"{exc.strerror or exc}") from None
     print(f"written: {path}  (use it with camera.calibration_file = \"{path}\")")
     return 0
 
@@ -120,10 +127,10 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
     cal_sub = p.add_subparsers(dest="calibrate_command", required=True, metavar="ACTION")
 
     def common(q: argparse.ArgumentParser) -> None:
-        q.add_argument("--config", metavar="FILE", default=argparse.SUPPRESS)
+        add_config(q)
         q.add_argument("--backend", help="hardware backend (default: backend.name, 'sim')")
-        q.add_argument("--seed", type=int, default=1, help="simulated scene seed")
-        q.add_argument("--cultivar", default="murano", help="simulated cultivar profile")
+        add_seed(q)
+        add_cultivar(q)
         q.add_argument("--port", metavar="PATH", help="serial backend: the arm's port")
 
     p_ext = cal_sub.add_parser(

@@ -22,7 +22,17 @@ from pathlib import Path
 
 import numpy as np
 
+from harvester.app.cli.options import (
+    add_int,
+    add_seed,
+    add_workers,
+    check_int,
+    default_workers,
+    output_dir,
+    output_file,
+)
 from harvester.config import Config
+from harvester.errors import DataError
 
 
 class _Bar:
@@ -47,9 +57,7 @@ class _Bar:
 
 
 def _workers(n: int | None) -> int:
-    import os
-
-    return n if n else max(1, min(4, os.cpu_count() or 1))
+    return n or default_workers()
 
 
 def _command(args: argparse.Namespace) -> str:
@@ -71,13 +79,14 @@ def _train(args: argparse.Namespace, config: Config) -> int:
     from harvester.perception.training import TrainParams, train
     from sim_drivers import dataset as simds
 
+    out = output_file(args.out)  # before the training, not after
+    device = pick_device(args.device)
     if args.threads:
         torch.set_num_threads(args.threads)
     meta = ModelMeta()
     workers = _workers(args.workers)
     if args.sim is not None:
-        if args.sim < 1:
-            raise ValueError("--sim: the number of frames must be at least 1")
+        check_int("--heldout", args.heldout, 0, len(simds.HELDOUT_SEEDS))
         print(f"rendering {args.sim} simulated frames ({workers} processes) ...",
               file=sys.stderr, flush=True)
         train_jobs = simds.sim_jobs(args.sim)
@@ -101,7 +110,6 @@ def _train(args: argparse.Namespace, config: Config) -> int:
                          max_steps=args.max_steps)
     print(f"training on {len(targets)} images ({source}), {params.epochs} epochs, "
           f"seed {params.seed}, {torch.get_num_threads()} threads", file=sys.stderr, flush=True)
-    device = pick_device(args.device)
     result = train(targets, params, meta, progress=_Bar(f"training ({device})"), device=device)
     meta = ModelMeta(
         scale=meta.scale, widths=meta.widths,
@@ -111,8 +119,10 @@ def _train(args: argparse.Namespace, config: Config) -> int:
                  ("final_loss", f"{result.losses[-1]:.4f}"),
                  ("torch", str(torch.__version__))),
     )
-    out = Path(args.out)
-    save_weights(out, result.model, meta)
+    try:
+        save_weights(out, result.model, meta)
+    except OSError as exc:
+        raise DataError(f"--out {out}: cannot write the weights: {exc.strerror or exc}") from None
     print(f"trained {result.steps} steps in {result.seconds:.0f} s; final loss "
           f"{result.losses[-1]:.4f}; weights written to {out}", file=sys.stderr)
     if heldout:
@@ -128,10 +138,14 @@ def _sim_dataset(args: argparse.Namespace, config: Config) -> int:
     from harvester.perception import dataset as ds
     from sim_drivers import dataset as simds
 
+    out = output_dir(args.out)
     first = simds.TRAIN_SEED0 if args.first_seed is None else args.first_seed
     jobs = simds.sim_jobs(args.frames, first)
-    n = ds.write_dataset(Path(args.out), simds.sim_samples(jobs, _workers(args.workers)),
-                         source=f"harvester sim dataset, seeds {jobs[0][0]}..{jobs[-1][0]}")
+    try:
+        n = ds.write_dataset(out, simds.sim_samples(jobs, _workers(args.workers)),
+                             source=f"harvester sim dataset, seeds {jobs[0][0]}..{jobs[-1][0]}")
+    except OSError as exc:
+        raise DataError(f"--out {out}: cannot write the dataset: {exc.strerror or exc}") from None
     print(f"{n} frames written to {args.out}")
     return 0
 
@@ -142,6 +156,7 @@ def _sim_detectors(args: argparse.Namespace, config: Config) -> int:
     from harvester.perception.pipeline import make_detector
     from sim_drivers import dataset as simds
 
+    check_int("--frames", args.frames, 1, len(simds.HELDOUT_SEEDS))
     pc = config.perception
     colour = make_detector(replace(pc, detector="colour"))
     learned = LearnedDetector(args.weights or pc.detector_weights or None,
@@ -162,17 +177,17 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train-detector",
                        help="train the learned detector on simulated frames or a dataset folder")
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--sim", type=int, metavar="N", help="train on N simulated frames")
+    add_int(src, "--sim", lo=1, metavar="N", help="train on N simulated frames")
     src.add_argument("--data", metavar="DIR", help="train on a dataset folder (docs/dataset.md)")
-    p.add_argument("--epochs", type=int, default=40)
-    p.add_argument("--batch", type=int, default=8)
-    p.add_argument("--seed", type=int, default=1, help="seed of initialisation and augmentation")
+    add_int(p, "--epochs", default=40)
+    add_int(p, "--batch", default=8)
+    add_seed(p, help="seed of initialisation and augmentation")
     p.add_argument("--out", default="berry_seg.pt", help="weights file to write")
-    p.add_argument("--heldout", type=int, default=20,
-                   help="--sim: held-out simulated frames to score (default 20)")
-    p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps")
-    p.add_argument("--workers", type=int, default=None, help="processes rendering frames")
-    p.add_argument("--threads", type=int, default=None, help="torch threads")
+    add_int(p, "--heldout", lo=0, default=20,
+            help="--sim: held-out simulated frames to score (default 20)")
+    add_int(p, "--max-steps", default=None, help="stop after this many steps")
+    add_workers(p, help="processes rendering frames")
+    add_int(p, "--threads", default=None, help="torch threads")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="cpu",
                    help="where to train (default cpu: reproducible; auto: CUDA when available)")
     p.set_defaults(func=_train)
@@ -180,16 +195,16 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
 
 def add_sim_subcommands(sim_sub: argparse._SubParsersAction) -> None:
     p = sim_sub.add_parser("dataset", help="write labelled simulated frames (docs/dataset.md)")
-    p.add_argument("--frames", type=int, default=100)
-    p.add_argument("--first-seed", type=int, default=None,
-                   help="first scene seed (default: the training seeds' first, 100000)")
+    add_int(p, "--frames", default=100)
+    add_seed(p, flag="--first-seed", default=None,
+             help="first scene seed (default: the training seeds' first, 100000)")
     p.add_argument("--out", required=True, help="dataset folder")
-    p.add_argument("--workers", type=int, default=None)
+    add_workers(p)
     p.set_defaults(func=_sim_dataset)
     p = sim_sub.add_parser("detectors",
                            help="colour and learned detector side by side on held-out frames")
-    p.add_argument("--frames", type=int, default=40, help="held-out frames (max 40)")
+    add_int(p, "--frames", default=40, help="held-out frames (max 40)")
     p.add_argument("--weights", help="weights file (default: perception.detector_weights or "
                    "the shipped file)")
-    p.add_argument("--workers", type=int, default=None)
+    add_workers(p)
     p.set_defaults(func=_sim_detectors)

@@ -57,7 +57,7 @@ from harvester.app.daemon.control import ControlError, ControlServer
 from harvester.app.daemon.platform import Platform, Section
 from harvester.app.daemon.sdnotify import Notifier
 from harvester.config import Config, config_to_toml, load_config
-from harvester.errors import UserError
+from harvester.errors import UsageError, UserError
 from harvester.hardware import HardwareError
 from harvester.logs import configure_logging, get_logger
 from harvester.records import AttemptStore, RecordsError
@@ -646,9 +646,9 @@ def _daemon_command(args: Any, config: Config) -> int:
     from harvester.app.daemon.platform import OperatorPlatform
 
     if args.sections is not None and args.sections < 0:
-        raise ValueError(f"--sections: must be >= 0 (got {args.sections})")
+        raise UsageError(f"--sections: must be >= 0 (got {args.sections})")
     if args.travel_s < 0:
-        raise ValueError(f"--travel-s: must be >= 0 (got {args.travel_s})")
+        raise UsageError(f"--travel-s: must be >= 0 (got {args.travel_s})")
     backend = args.backend or config.backend.name
     platform: Platform
     make_platform = load_backend(backend).platform  # the backend's own, or the operator
@@ -680,6 +680,6 @@ def _control_command(args: Any, config: Config) -> int:
     try:
         answer = request(path, args.action)
     except ControlError as exc:
-        raise ValueError(str(exc)) from None
+        raise UsageError(str(exc)) from None
     print(json.dumps(answer, sort_keys=True))
     return 0 if answer.get("ok") else 1

@@ -13,7 +13,6 @@ results; the paper's (:data:`PAPER_FIGURES`) are field results.
 
 from __future__ import annotations
 
-import os
 import tempfile
 from collections import Counter
 from collections.abc import Callable, Sequence
@@ -101,7 +100,7 @@ def _run_scene(job: SceneJob) -> list[AttemptResult]:
             config, backend="sim", policy=job.policy, db=db,
             options={"seed": job.seed, "cultivar": job.cultivar}, on_enter=on_enter,
         )
-        with AttemptStore(db) as store:
+        with AttemptStore(db, readonly=True) as store:
             records = store.attempts(summary["run_id"])
     out = []
     for rec in records:
@@ -271,10 +270,6 @@ def to_json(cultivar: str, seeds: Sequence[int], config: Config,
         "paper_figures": PAPER_FIGURES.get(cultivar),
         "attempts": {p: [asdict(x) for x in a] for p, a in attempts.items()},
     }
-
-
-def default_workers() -> int:
-    return max(1, min(4, os.cpu_count() or 1))
 
 
 def draw_comparison(cultivar: str, figures: dict[str, dict[str, Any]], path: str | Path) -> Path:

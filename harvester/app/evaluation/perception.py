@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from harvester.app.evaluation import PERCEPTION_SEEDS
 from harvester.config import Config
 from harvester.geometry import Box
 from harvester.perception.deproject import deproject
@@ -34,9 +35,6 @@ from harvester.perception.pipeline import make_detector, perceive
 from harvester.perception.roi import count_blocks, occupancy
 from sim_drivers.robot import SimRobot
 from sim_drivers.scene import ID_GRIPPER, ID_TABLE, ID_TUBES
-
-#: The fixed seeds of the accuracy test: 50 frames per cultivar profile.
-PERCEPTION_SEEDS: tuple[int, ...] = tuple(range(7000, 7050))
 
 #: A ripe berry counts for recall when at least this fraction of it is visible.
 MIN_VISIBLE = 0.6

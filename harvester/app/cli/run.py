@@ -1,0 +1,77 @@
+"""``harvester run``: harvest one plant section and print a summary."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from harvester.app.cli.options import add_config, add_cultivar, add_policy, add_seed
+from harvester.config import Config
+from harvester.errors import UsageError
+
+
+def _run(args: argparse.Namespace, config: Config) -> int:
+    import json
+
+    from harvester.app.compose import format_summary, run_harvest
+    from harvester.logs import configure_logging
+    from harvester.records import AttemptStore
+
+    configure_logging(config.logging.format, config.logging.level, sys.stderr)
+    options = {"seed": args.seed, "cultivar": args.cultivar}
+    if args.port:  # the serial backend's port (overrides serial.arm_port)
+        options["port"] = args.port
+    if args.scenario:
+        from sim_drivers.scenarios import SCENARIOS
+
+        if args.scenario not in SCENARIOS:
+            raise UsageError(
+                f"--scenario: unknown scenario {args.scenario!r} "
+                f"(known: {', '.join(sorted(SCENARIOS))})"
+            )
+        options["scenario"] = args.scenario
+
+    def progress(state: str, ctx) -> None:
+        attempt = None if ctx.attempt is None else ctx.attempt.record_id
+        print(
+            f"[{ctx.devices.clock():7.2f} s] {state}"
+            + (f" (attempt {attempt})" if attempt else ""),
+            file=sys.stderr,
+            flush=True,
+        )
+
+    with AttemptStore(args.db) as store:  # a database that is not ours: before any device
+        summary = run_harvest(
+            config,
+            backend=args.backend,
+            policy=args.policy,
+            store=store,
+            options=options,
+            on_enter=progress,
+        )
+    if args.json:
+        print(json.dumps(summary, sort_keys=True))
+    else:
+        print(format_summary(summary))
+    return 0 if summary["final_state"] == "done" else 1
+
+
+def add_subcommands(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="harvest one plant section and print a summary")
+    add_config(p)
+    p.add_argument("--backend", help="hardware backend (default: backend.name, 'sim')")
+    add_cultivar(p)
+    add_seed(p)
+    p.add_argument(
+        "--scenario", help="a hand-built simulated scene instead (see sim_drivers/scenarios.py)"
+    )
+    add_policy(p)
+    p.add_argument("--db", default="harvest.db", help="attempt database (SQLite)")
+    p.add_argument(
+        "--port",
+        metavar="PATH",
+        help="serial backend: the arm's (and gripper's) device path or pyserial URL "
+        "(overrides serial.arm_port)",
+    )
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.set_defaults(func=_run)

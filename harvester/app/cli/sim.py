@@ -1,0 +1,64 @@
+"""``harvester sim show|accuracy|firmware`` (and ``dataset``, ``detectors`` from
+:mod:`harvester.app.cli.detector`): the simulated robot."""
+
+from __future__ import annotations
+
+import argparse
+
+from harvester.app.cli.options import CULTIVARS, add_cultivar, add_int, add_seed, output_dir
+from harvester.config import Config
+
+
+def _sim_show(args: argparse.Namespace, config: Config) -> int:
+    from sim_drivers.show import show
+
+    for path in show(args.seed, args.cultivar, output_dir(args.out)):
+        print(path)
+    return 0
+
+
+def _sim_accuracy(args: argparse.Namespace, config: Config) -> int:
+    from harvester.app.evaluation.perception import PERCEPTION_SEEDS, evaluate, format_reports
+
+    seeds = PERCEPTION_SEEDS[: args.frames]
+    reports = [evaluate(c, seeds, config) for c in args.cultivar or list(CULTIVARS)]
+    print(f"perception accuracy on simulated frames, seeds {seeds[0]}..{seeds[-1]}")
+    print(format_reports(reports))
+    return 0 if all(all(r.passes().values()) for r in reports) else 1
+
+
+def _sim_firmware(args: argparse.Namespace, config: Config) -> int:
+    from sim_drivers import firmware
+
+    argv = ["--seed", str(args.seed), "--cultivar", args.cultivar] + (
+        ["--ideal"] if args.ideal else []
+    )
+    return int(firmware.main(argv) or 0)
+
+
+def add_subcommands(sub: argparse._SubParsersAction) -> None:
+    from harvester.app.cli.detector import add_sim_subcommands
+    from harvester.app.evaluation import PERCEPTION_SEEDS
+
+    p = sub.add_parser("sim", help="the simulated robot")
+    sim_sub = p.add_subparsers(dest="sim_command", required=True, metavar="ACTION")
+    p_show = sim_sub.add_parser("show", help="write RGB, depth and overview pictures of a scene")
+    add_seed(p_show, help=None)
+    add_cultivar(p_show, help=None)
+    p_show.add_argument("--out", default="out/scene", help="output folder")
+    p_show.set_defaults(func=_sim_show)
+    p_acc = sim_sub.add_parser(
+        "accuracy", help="perception accuracy against the simulator's ground truth"
+    )
+    add_cultivar(p_acc, action="append", default=None, help="cultivar(s) (default: both)")
+    n = len(PERCEPTION_SEEDS)
+    add_int(p_acc, "--frames", lo=1, hi=n, default=n, help=f"frames per cultivar (max {n})")
+    p_acc.set_defaults(func=_sim_accuracy)
+    add_sim_subcommands(sim_sub)
+    p_fw = sim_sub.add_parser(
+        "firmware", help="serve the emulated arm and gripper firmware on a pseudo-terminal"
+    )
+    p_fw.add_argument("--ideal", action="store_true", help="ideal devices instead of the simulator")
+    add_seed(p_fw, help=None)
+    add_cultivar(p_fw, help=None)
+    p_fw.set_defaults(func=_sim_firmware)
