@@ -14,10 +14,10 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 import ruckig
-from fakes.link import wait_for
+from fakes.link import ARM, LIMITS, MOTION, ZERO, lossy_serial_arm, wait_for
 
 from drivers.arm import SerialArm
-from drivers.link import LinkConfig, SerialLink
+from drivers.link import SerialLink
 from drivers.protocol import (
     FLAG_RETRANSMIT,
     REPLY_TYPES,
@@ -34,22 +34,15 @@ from drivers.protocol import (
     NakCode,
     encode_frame,
 )
-from harvester.config import ArmConfig, MotionConfig
 from harvester.hardware import DeviceFault
 from sim_drivers.firmware import (
     STEP_TOLERANCE,
     FirmwareEmulator,
     IdealArm,
     IdealGripper,
-    Limits,
-    WireFaults,
 )
 
-ARM = ArmConfig()
-MOTION = MotionConfig()
-LIMITS = Limits.from_config(ARM, MOTION)
 HOME = np.array(ARM.home)
-ZERO = np.zeros(3)
 PERIOD = 1.0 / MOTION.control_rate_hz
 
 
@@ -243,17 +236,8 @@ def _jerk_limited(start: np.ndarray, target: np.ndarray) -> list[tuple[np.ndarra
 def test_a_jerk_limited_stream_at_the_full_limits_never_trips_the_step_check(
     drop_rate: float,
 ) -> None:
-    ideal = IdealArm()
-    faults = WireFaults(drop_rate=drop_rate, seed=5)
-    cfg = LinkConfig(retry_interval=0.02, max_retries=10)
     far = np.array([2.5, -1.0, 0.40])
-    with (
-        FirmwareEmulator(ideal, limits=LIMITS, faults=faults) as emu,
-        SerialLink(emu.device_path, cfg) as lnk,
-    ):
-        arm = SerialArm(lnk, ARM, MOTION)
-        arm.enable()
-        arm.home()
+    with lossy_serial_arm(IdealArm(), drop_rate, seed=5) as (emu, arm):
         there = _jerk_limited(HOME, far)
         back = _jerk_limited(far, HOME)
         vmax_steps = sum(np.any(np.abs(v) >= 0.999 * LIMITS.vmax) for _, v, _ in there)

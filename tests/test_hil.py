@@ -24,7 +24,7 @@ from typing import Any, ClassVar
 import numpy as np
 import pytest
 import structlog
-from fakes.link import wait_for
+from fakes.link import ARM, LIMITS, MOTION, ZERO, wait_for
 
 import harvester.app.compose as app
 from drivers.arm import SerialArm
@@ -33,7 +33,7 @@ from drivers.gripper import SerialGripper
 from drivers.link import CommandRefused, SerialLink
 from drivers.protocol import NakCode, SimStep, SimTime, decode_frame, encode_frame
 from harvester.app.cli import main
-from harvester.config import ArmConfig, Config, ConfigError, MotionConfig, config_from_mapping
+from harvester.config import Config, ConfigError, config_from_mapping
 from harvester.hardware import (
     Arm,
     CameraIntrinsics,
@@ -43,13 +43,9 @@ from harvester.hardware import (
     RGBDFrame,
 )
 from harvester.records import AttemptRecord, AttemptStore
-from sim_drivers.firmware import FirmwareEmulator, IdealArm, IdealGripper, Limits
+from sim_drivers.firmware import FirmwareEmulator, IdealArm, IdealGripper
 from sim_drivers.hil import LockstepArm, LockstepGripper, SimulatedClock, create_hil
 
-ARM = ArmConfig()
-MOTION = MotionConfig()
-LIMITS = Limits.from_config(ARM, MOTION)
-ZERO = np.zeros(3)
 REPO = Path(__file__).resolve().parents[1]
 
 

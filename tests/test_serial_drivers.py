@@ -11,13 +11,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
-from fakes.link import wait_for
+from fakes.link import ARM, LIMITS, MOTION, ZERO, lossy_serial_arm, wait_for
 
 from drivers.arm import SerialArm, SetpointRefused
 from drivers.gripper import SerialGripper
 from drivers.link import LinkConfig, SerialLink
 from drivers.protocol import STATE_BERRY, GripperStateMsg, JointStateMsg
-from harvester.config import ArmConfig, MotionConfig
 from harvester.hardware import (
     Arm,
     CutterState,
@@ -26,12 +25,7 @@ from harvester.hardware import (
     Gripper,
     HardwareError,
 )
-from sim_drivers.firmware import FirmwareEmulator, IdealArm, IdealGripper, Limits, WireFaults
-
-ARM = ArmConfig()
-MOTION = MotionConfig()
-LIMITS = Limits.from_config(ARM, MOTION)
-ZERO = np.zeros(3)
+from sim_drivers.firmware import FirmwareEmulator, IdealArm, IdealGripper, WireFaults
 
 
 @dataclass
@@ -230,15 +224,7 @@ def _trajectory(t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def test_lost_setpoints_are_filled_without_a_jump() -> None:
     ideal = IdealArm()
-    faults = WireFaults(drop_rate=0.05, seed=11)
-    cfg = LinkConfig(retry_interval=0.02, max_retries=10)
-    with (
-        FirmwareEmulator(ideal, limits=LIMITS, faults=faults) as emu,
-        SerialLink(emu.device_path, cfg) as lnk,
-    ):
-        arm = SerialArm(lnk, ARM, MOTION)
-        arm.enable()
-        arm.home()
+    with lossy_serial_arm(ideal, 0.05, seed=11) as (emu, arm):
         n = 200
         for i in range(n):
             arm.send_setpoint(*_trajectory(i / 250))
