@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 SUDO   := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
-.PHONY: run test test-quick bench lint clean system-deps
+.PHONY: run test test-quick bench lint clean system-deps browser-deps
 
 $(STAMP): pyproject.toml Makefile
 	@$(MAKE) --no-print-directory system-deps
@@ -22,10 +22,16 @@ system-deps:
 		echo "installing libusb-1.0-0 (needed by Open3D)"; \
 		$(SUDO) apt-get update -qq && $(SUDO) apt-get install -y -qq libusb-1.0-0; fi
 
+# The HTML report's test opens it in a real headless browser (Debian's Chromium).
+browser-deps:
+	@if ! command -v chromium >/dev/null 2>&1; then \
+		echo "installing chromium (the HTML report's browser test)"; \
+		$(SUDO) apt-get update -qq && $(SUDO) apt-get install -y -qq chromium; fi
+
 run: $(STAMP)
 	$(BIN)/harvester run --cultivar murano --seed 1
 
-test: $(STAMP)
+test: $(STAMP) browser-deps
 	$(BIN)/python -m pytest
 
 test-quick: $(STAMP)

@@ -41,6 +41,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from harvester.app.compose import run_harvest
+from harvester.app.progress import Progress, log_stream
 from harvester.config import Config
 from harvester.logs import configure_logging
 from harvester.records import AttemptStore, Outcome
@@ -238,13 +239,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cultivar", default="malling_centenary")
     parser.add_argument("--stall-rate", type=float, default=0.3, help="200 ms stalls per s")
     args = parser.parse_args(argv)
-    configure_logging("json", "error", sys.stderr)
+    configure_logging("auto", "error", log_stream())
     rows = []
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as tmp, Progress(args.runs, "fault campaign", "runs") as bar:
         for run in range(args.runs):
             rows.append(campaign_run(run, Path(tmp) / f"run{run}.db", seed=args.seed,
                                      cultivar=args.cultivar, attempts=args.attempts,
                                      stall_rate=args.stall_rate))
+            bar.update(ok=f"{sum(r['ok'] for r in rows)}/{len(rows)}")
     print(f"fault campaign: scene {args.cultivar} seed {args.seed}, {args.attempts} attempts "
           f"at most per run; bit errors 1e-4, 1 % dropped frames, 200 ms stalls "
           f"({args.stall_rate}/s), one 0.3 s unplug per run")

@@ -46,6 +46,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from harvester.app.daemon.control import ControlError, request  # noqa: E402
+from harvester.app.progress import Progress  # noqa: E402
 
 
 def _vm(pid: int, key: str) -> float | None:
@@ -104,6 +105,7 @@ def main(argv: list[str] | None = None) -> int:
 
     poller = threading.Thread(target=poll, daemon=True)
     poller.start()
+    bar = Progress(args.sections, "soak", "sections")
     try:
         assert proc.stdout is not None
         for line in proc.stdout:
@@ -117,17 +119,13 @@ def main(argv: list[str] | None = None) -> int:
                 ending.set()
             if e.get("event") == "section_finished":
                 finished.append(e)
-                n = len(finished)
-                if n == 1 or n % 10 == 0 or n == args.sections:
-                    print(
-                        f"  section {n:4d}/{args.sections}: rss {e['rss_mib']:7.1f} MiB, "
-                        f"{time.monotonic() - t0:7.1f} s",
-                        flush=True,
-                    )
+                bar.update(rss=f"{e['rss_mib']:.1f} MiB")
         rc = proc.wait()
     except KeyboardInterrupt:
         proc.send_signal(signal.SIGTERM)
         rc = proc.wait(120)
+    finally:
+        bar.close()
     poller.join(10)
     wall = time.monotonic() - t0
 

@@ -36,6 +36,8 @@ from harvester.hardware import Devices, HardwareError
 from harvester.motion import ScaraKinematics, TrajectoryExecutor, TrajectoryPlanner
 from harvester.motion.scara import UnreachableError
 
+#: The routines' ``progress`` callback: called once per pose, as it is done, with a line
+#: saying what was seen there (``... pose 3/16: ...``), so a caller can count the poses.
 Progress = Callable[[str], None]
 
 

@@ -16,6 +16,10 @@ that passes ``PRAGMA quick_check``. Anything else (another program's database, a
 schema, a damaged or truncated file, a read-only file or folder when writing) is a
 :class:`RecordsError` naming the file, and the file is left as it was.
 ``AttemptStore(path, readonly=True)`` reads an existing database without writing to it.
+
+Schema version 2 adds the ``images`` table (:class:`AttemptImage`: a picture of each attempt,
+JPEG). A version-1 database is migrated in place, in one transaction, when it is opened for
+writing; opened read-only it is read as it is (no images).
 """
 
 from __future__ import annotations
@@ -31,12 +35,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from harvester.errors import DataError
 from harvester.stages import RECORDED_STAGES
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 #: Stages with a recorded outcome: ``align`` (closed-loop alignment; its detail holds the
 #: corrections), the paper's three separation stages, and the whole attempt.
@@ -127,9 +132,30 @@ CREATE TABLE IF NOT EXISTS stages (
 );
 """
 
+#: Added by schema version 2.
+_IMAGES = """
+CREATE TABLE IF NOT EXISTS images (
+    attempt_id INTEGER NOT NULL REFERENCES attempts(id),
+    kind TEXT NOT NULL,
+    width INTEGER NOT NULL,
+    height INTEGER NOT NULL,
+    jpeg BLOB NOT NULL,
+    thumb BLOB NOT NULL,
+    recorded_at REAL NOT NULL,
+    PRIMARY KEY (attempt_id, kind)
+);
+"""
 
 #: The tables of the schema (all of them must be there).
-TABLES = frozenset({"meta", "runs", "attempts", "stages"})
+TABLES = frozenset({"meta", "runs", "attempts", "stages", "images"})
+
+#: The tables of each schema version this controller reads.
+_VERSION_TABLES = {1: TABLES - {"images"}, 2: TABLES}
+
+#: Largest widths [px] of an image's full view and thumbnail, and their JPEG quality.
+IMAGE_WIDTH = 960
+THUMB_WIDTH = 240
+JPEG_QUALITY = 80
 
 
 class RecordsError(DataError):
@@ -150,12 +176,45 @@ def _json(value: Any) -> str:
     return json.dumps(value, default=default, separators=(",", ":"))
 
 
+def _fit_width(rgb: np.ndarray, width: int) -> np.ndarray:
+    """``rgb`` scaled down (area-averaged) to at most ``width`` pixels wide."""
+    h, w = rgb.shape[:2]
+    if w <= width:
+        return rgb
+    return cv2.resize(rgb, (width, max(1, round(h * width / w))), interpolation=cv2.INTER_AREA)
+
+
+def _jpeg(rgb: np.ndarray) -> bytes:
+    ok, data = cv2.imencode(
+        ".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
+    )
+    if not ok:
+        raise ValueError(f"cannot encode a {rgb.shape} image as JPEG")
+    return data.tobytes()
+
+
 @dataclass(frozen=True)
 class StageRecord:
     stage: str
     outcome: Outcome
     obstacles: int
     detail: dict[str, Any] | None
+
+
+@dataclass(frozen=True)
+class AttemptImage:
+    """A picture of an attempt, stored with it. ``kind`` ``"aligned"`` is the camera frame at
+    the end of closed-loop alignment with the target box and its occupied RoI blocks drawn
+    over it (like the paper's Fig. 9(d)). ``jpeg`` is the full view (at most 960 px wide),
+    ``thumb`` a thumbnail (at most 240 px wide); ``width`` and ``height`` are the full
+    view's size in pixels."""
+
+    attempt_id: int
+    kind: str
+    width: int
+    height: int
+    jpeg: bytes
+    thumb: bytes
 
 
 @dataclass(frozen=True)
@@ -184,6 +243,7 @@ class AttemptStore:
         self.path = str(path)
         self.readonly = readonly
         self._clock = clock
+        self.schema_version = SCHEMA_VERSION  # the file's, once _inspect has read it
         file = Path(path)
         fresh = not file.exists() or (file.is_file() and file.stat().st_size == 0)
         if readonly and fresh:
@@ -202,10 +262,12 @@ class AttemptStore:
                 self._db.execute("PRAGMA foreign_keys=ON")
                 if fresh:
                     self._db.executescript(
-                        "BEGIN IMMEDIATE;" + _SCHEMA + "INSERT OR IGNORE INTO meta (key, value)"
-                        f" VALUES ('schema_version', '{SCHEMA_VERSION}'); COMMIT;"
+                        "BEGIN IMMEDIATE;" + _SCHEMA + _IMAGES + "INSERT OR IGNORE INTO meta"
+                        f" (key, value) VALUES ('schema_version', '{SCHEMA_VERSION}'); COMMIT;"
                     )
                     self._inspect()
+                elif self.schema_version < SCHEMA_VERSION:
+                    self._migrate()
         except sqlite3.DatabaseError as exc:
             self._db.close()
             raise RecordsError(f"{self.path}: not a usable attempt database ({exc})") from None
@@ -271,19 +333,37 @@ class AttemptStore:
                 "left unchanged"
             )
         version = int(row[0])
-        if version != SCHEMA_VERSION:
+        if version not in _VERSION_TABLES:
             newer = " (written by a newer controller)" if version > SCHEMA_VERSION else ""
             raise RecordsError(
                 f"{self.path}: schema version {version}, this controller writes "
                 f"{SCHEMA_VERSION}{newer}: left unchanged"
             )
-        missing = TABLES - names
+        missing = _VERSION_TABLES[version] - names
         if missing:
             raise RecordsError(f"{self.path}: damaged: no table {', '.join(sorted(missing))}")
         check = self._db.execute("PRAGMA quick_check").fetchone()[0]
         if check != "ok":
             raise RecordsError(f"{self.path}: damaged: {check}")
+        self.schema_version = version
         return version
+
+    def _migrate(self) -> None:
+        """Bring an older database (checked by :meth:`_inspect`) to this schema version, in
+        one transaction: version 1 gains the ``images`` table."""
+        try:
+            with self._tx() as db:
+                db.execute(_IMAGES)
+                db.execute(
+                    "UPDATE meta SET value = ? WHERE key = 'schema_version' AND value = '1'",
+                    (str(SCHEMA_VERSION),),
+                )
+        except sqlite3.DatabaseError as exc:
+            raise RecordsError(
+                f"{self.path}: cannot migrate schema version {self.schema_version} to "
+                f"{SCHEMA_VERSION} ({exc}): left unchanged"
+            ) from None
+        self.schema_version = SCHEMA_VERSION
 
     # ---------------------------------------------------------------- writing
 
@@ -399,7 +479,46 @@ class AttemptStore:
             )
         return ids
 
+    def save_image(self, attempt_id: int, kind: str, rgb: np.ndarray) -> None:
+        """Store (or replace) the picture ``kind`` of an attempt: ``rgb`` ``(H, W, 3)``
+        ``uint8`` as a JPEG at most :data:`IMAGE_WIDTH` wide and a thumbnail at most
+        :data:`THUMB_WIDTH` wide."""
+        image = np.asarray(rgb)
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8 or not image.size:
+            raise ValueError(f"an image is (H, W, 3) uint8, got {image.shape} {image.dtype}")
+        if not kind:
+            raise ValueError("an image needs a kind (e.g. 'aligned')")
+        full = _fit_width(image, IMAGE_WIDTH)
+        jpeg, thumb = _jpeg(full), _jpeg(_fit_width(full, THUMB_WIDTH))
+        with self._tx() as db:
+            db.execute(
+                "INSERT OR REPLACE INTO images"
+                " (attempt_id, kind, width, height, jpeg, thumb, recorded_at)"
+                " VALUES (?, ?, ?, ?, ?, ?, ?)",
+                (attempt_id, kind, full.shape[1], full.shape[0], jpeg, thumb, self._clock()),
+            )
+
     # ---------------------------------------------------------------- reading
+
+    def images(self, attempt_id: int) -> list[AttemptImage]:
+        """The pictures of an attempt, by kind (none in a version-1 database)."""
+        return self._images("WHERE attempt_id = ? ORDER BY kind", (attempt_id,))
+
+    def image(self, attempt_id: int, kind: str = "aligned") -> AttemptImage | None:
+        """One picture of an attempt, or ``None``."""
+        found = self._images("WHERE attempt_id = ? AND kind = ?", (attempt_id, kind))
+        return found[0] if found else None
+
+    def _images(self, where: str, args: tuple[Any, ...]) -> list[AttemptImage]:
+        if self.schema_version < 2:
+            return []
+        try:
+            rows = self._db.execute(
+                "SELECT attempt_id, kind, width, height, jpeg, thumb FROM images " + where, args
+            ).fetchall()
+        except sqlite3.DatabaseError as exc:
+            raise RecordsError(f"{self.path}: cannot be read ({exc})") from None
+        return [AttemptImage(r[0], r[1], r[2], r[3], bytes(r[4]), bytes(r[5])) for r in rows]
 
     def attempts(self, run_id: int | None = None) -> list[AttemptRecord]:
         try:

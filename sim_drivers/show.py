@@ -9,7 +9,9 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
-from harvester.config import CameraConfig
+from harvester.config import CameraConfig, Config
+from harvester.perception.overlay import attempt_picture
+from harvester.perception.pipeline import perceive
 from sim_drivers.camera import SimCamera
 from sim_drivers.params import CameraMount, SimParams
 from sim_drivers.robot import SimRobot
@@ -44,9 +46,22 @@ def write_png(path: Path, image: np.ndarray) -> Path:
     return path
 
 
+def target_overlay(robot: SimRobot, frame, config: Config | None = None) -> np.ndarray:
+    """The camera image with the first target (the lowest ripe berry found: the one the
+    controller tries first) and its occupied RoI blocks drawn over it, like the paper's
+    Fig. 9(d); the image alone when no berry is found."""
+    targets = perceive(frame, robot.camera_to_arm, config or Config())
+    first = min(targets, key=lambda t: float(t.box.lo[2]), default=None)
+    box = None if first is None else (first.box.lo, first.box.hi)
+    return attempt_picture(frame.rgb, frame.intrinsics, robot.camera_to_arm, box,
+                           None if first is None else first.occupancy,
+                           max_width=frame.intrinsics.width)
+
+
 def show(seed: int, cultivar: str, out: Path) -> list[Path]:
-    """Write ``rgb.png``, ``depth.png`` (colour-mapped) and ``overview.png`` (a wide view
-    from further back and above) of the scene ``seed``/``cultivar`` into ``out``."""
+    """Write ``rgb.png``, ``depth.png`` (colour-mapped), ``overview.png`` (a wide view
+    from further back and above) and ``overlay.png`` (:func:`target_overlay`) of the scene
+    ``seed``/``cultivar`` into ``out``."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     robot = SimRobot.from_seed(seed, cultivar)
@@ -58,7 +73,8 @@ def show(seed: int, cultivar: str, out: Path) -> list[Path]:
     cfg = CameraConfig(fx=640.0, fy=640.0)
     overview = SimCamera(robot.world, cfg, wide, seed=seed).render()
     paths.append(write_png(out / "overview.png", overview["rgb"]))
+    paths.append(write_png(out / "overlay.png", target_overlay(robot, frame)))
     return paths
 
 
-__all__ = ["SimParams", "colour_map_depth", "show", "write_png"]
+__all__ = ["SimParams", "colour_map_depth", "show", "target_overlay", "write_png"]

@@ -4,12 +4,19 @@ Move below the target at the plan's entry height, capture again, re-localise the
 (it may have swung after earlier picks), and repeat until two estimates agree within
 ``harvest.align_tolerance``; then plan the separation from the settled estimate. A berry
 that cannot be found again, or does not settle, aborts with ``target_moved``.
+
+The attempt's ``aligned`` picture is the last alignment frame with the settled target box
+and the occupied blocks its plan was made from drawn over it (no extra capture); a picture
+that cannot be stored is logged and the attempt goes on.
 """
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
+from harvester.perception.overlay import attempt_picture
 from harvester.perception.pipeline import Target
 from harvester.records import FailureReason, Outcome
 from states.actions import StageAbort, move_through
@@ -57,10 +64,31 @@ def run(ctx: Context) -> str:
             attempt.target = estimate
             attempt.plan = ctx.policy.plan(estimate, ctx.config.separation, ctx.tool_point())
             ctx.store.set_plan(attempt.record_id, plan_record(attempt.plan))
+            save_picture(ctx, estimate)
             move_through(ctx, attempt.plan.waypoints[:1])
             return "aligned"
         move_through(ctx, below(ctx, estimate))
     raise StageAbort(FailureReason.TARGET_MOVED, "the target did not settle")
+
+
+def save_picture(ctx: Context, target: Target) -> None:
+    """Store the ``aligned`` picture of the attempt: ``ctx.frame`` (the frame ``target``
+    was found in) with its box and occupied blocks. Never raises: a failure is logged."""
+    attempt, frame = ctx.attempt, ctx.frame
+    if attempt is None or frame is None:
+        return
+    start = time.perf_counter()
+    try:
+        rgb = attempt_picture(
+            frame.rgb, frame.intrinsics, ctx.devices.camera_to_arm,
+            (target.box.lo, target.box.hi), target.occupancy,
+        )
+        ctx.store.save_image(attempt.record_id, "aligned", rgb)
+    except Exception as exc:  # a picture is never worth an attempt
+        ctx.log.warning("picture_not_saved", attempt=attempt.record_id, error=repr(exc))
+        return
+    ctx.log.debug("picture_saved", attempt=attempt.record_id,
+                  ms=round(1000 * (time.perf_counter() - start), 1))
 
 
 def plan_record(plan) -> dict:

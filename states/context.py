@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from harvester.config import Config
-from harvester.hardware import Devices
+from harvester.hardware import Devices, RGBDFrame
 from harvester.motion.executor import TrajectoryExecutor
 from harvester.motion.scara import ScaraKinematics
 from harvester.motion.trajectory import TrajectoryPlanner
@@ -72,6 +72,9 @@ class Context:
     history: list[str] = field(default_factory=list)
     results: list[AttemptSummary] = field(default_factory=list)
     candidates: list[Target] = field(default_factory=list)
+    #: The last camera frame the perception ran on (``detect``, each ``align`` step): the
+    #: attempt's picture is drawn on it, so no frame is captured for the picture alone.
+    frame: RGBDFrame | None = None
     #: Set (from any thread: a signal, the control socket, the debug mode) to stop the run:
     #: the current motion brakes smoothly, the arm retreats, the attempt is recorded as
     #: interrupted (state ``interrupted``), and the run ends.

@@ -31,8 +31,9 @@ def capture(ctx: Context) -> RGBDFrame:
 
 
 def locate(ctx: Context) -> list[Target]:
-    """The ripe berries in a fresh frame (arm frame)."""
+    """The ripe berries in a fresh frame (arm frame); the frame is kept in ``ctx.frame``."""
     frame = capture(ctx)
+    ctx.frame = frame
     return perceive(frame, ctx.devices.camera_to_arm, ctx.config, ctx.detector)
 
 

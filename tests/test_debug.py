@@ -9,11 +9,13 @@ import sys
 from pathlib import Path
 from types import SimpleNamespace
 
+import cv2
 import numpy as np
 import pexpect
 import pytest
 
 from harvester.app.debug import Debugger, state_names
+from harvester.perception.overlay import TARGET_COLOUR
 from harvester.records import AttemptStore, Outcome
 from states.actions import StageAbort, StopRequested
 
@@ -71,6 +73,12 @@ def test_debug_steps_breaks_prints_saves_aborts_and_quits(tmp_path):
         out = _send(child, "save")
         saved = Path(out.split("picture saved:")[1].split()[0])
         assert saved.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        # Beside it, the camera view (the last frame, full size) with the target drawn over.
+        camera = Path(out.split("camera view saved:")[1].split()[0])
+        assert camera == saved.with_name(saved.stem + "-camera.png")
+        view = cv2.cvtColor(cv2.imread(str(camera)), cv2.COLOR_BGR2RGB)
+        assert view.shape == (720, 1280, 3)
+        assert np.all(view == TARGET_COLOUR, axis=2).sum() > 100
         out = _send(child, "abort")
         assert "aborting the attempt safely" in out and "before state abort" in out
         out = _send(child, "continue")  # the abort's retreat, then the next attempt

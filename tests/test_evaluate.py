@@ -53,7 +53,19 @@ def test_aggregate_follows_the_papers_counting() -> None:
     assert f["damaged_per_attempt"] == 0.75
     text = format_comparison("murano", [1, 2], {"paper": f, "none": f})
     assert "simulation results" in text and "45.6 %" in text and "22.2 %" in text
-    assert "| whole-process success | 50.0 % (2/4) | 45.6 % | 50.0 % (2/4) | 22.2 % |" in text
+    assert ("| whole-process success | 50.0 % (2/4; 15.0-85.0 %) | 45.6 % "
+            "| 50.0 % (2/4; 15.0-85.0 %) | 22.2 % |") in text
+    assert "| top success (attempts with obstacles there) | 33.3 % (1/3; 6.1-79.2 %) |" in text
+
+
+def test_results_json_keeps_the_scored_fields_only() -> None:
+    a = dataclasses.replace(_attempt(True, {"bottom": 0, "central": 0, "top": 0}, {}, 1.0),
+                            record=object(), image=object())
+    saved = a.saved()
+    assert "record" not in saved and "image" not in saved
+    assert saved == {f.name: getattr(a, f.name) for f in dataclasses.fields(a)
+                     if f.name not in ("record", "image")}
+    assert a == dataclasses.replace(a, record=None, image=None)  # not part of the score
 
 
 @pytest.mark.slow
@@ -88,3 +100,10 @@ def test_evaluate_on_a_few_scenes_matches_the_records(tmp_path, capsys) -> None:
         assert saved["figures"][policy] == json.loads(json.dumps(aggregate(attempts[policy])))
     assert "whole-process success" in printed and "simulation results" in printed
     assert (tmp_path / "out" / "comparison.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert all("image" not in a and "record" not in a
+               for rows in saved["attempts"].values() for a in rows)
+    page = (tmp_path / "out" / "index.html").read_text()
+    assert page.startswith("<!DOCTYPE html>") and "id='table2'" in page
+    assert "http" not in page
+    pictures = sorted(p.name for p in (tmp_path / "out" / "attempts").iterdir())
+    assert all(f"attempts/{name}" in page for name in pictures)

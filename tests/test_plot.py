@@ -3,6 +3,7 @@ attempt, from the stored plan waypoints (the paper's Fig. 11 (a-7))."""
 
 from __future__ import annotations
 
+import dataclasses
 import struct
 import subprocess
 import sys
@@ -12,8 +13,7 @@ import numpy as np
 import pytest
 
 from harvester.app.cli import main
-from harvester.app.plot import block_bounds
-from harvester.perception.roi import count_blocks, layer_from_blocks
+from harvester.perception.roi import block_bounds, count_blocks, layer_from_blocks
 from harvester.planning.separation import plan_separation
 from harvester.records import AttemptStore, FailureReason, Outcome
 from states.align import plan_record
@@ -74,6 +74,17 @@ def test_plot_attempt_writes_the_picture(db, tmp_path, capsys):
     assert main(["plot", "attempt", "2", "--db", str(db), "--out", str(out2)]) == 0
     assert "no stored plan" in capsys.readouterr().err
     assert _png_size(out2) == (1100, 520)
+
+
+def test_attempt_png_is_the_same_picture_in_memory(db, tmp_path):
+    from harvester.app.plot import PlotError, attempt_png, load_attempt
+
+    record = load_attempt(db, 1)
+    data = attempt_png(record)
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and struct.unpack(">II", data[16:24]) == (1100, 520)
+    bare = dataclasses.replace(record, target={}, plan=None)
+    with pytest.raises(PlotError):
+        attempt_png(bare)
 
 
 def test_plot_unknown_attempt_is_one_line(db, tmp_path):

@@ -10,11 +10,14 @@ import subprocess
 import sys
 import textwrap
 
+import cv2
 import numpy as np
 import pytest
 
 from harvester.records import (
+    _SCHEMA,
     SCHEMA_VERSION,
+    AttemptImage,
     AttemptStore,
     FailureReason,
     Outcome,
@@ -142,11 +145,11 @@ def test_a_future_schema_is_refused_without_writing(tmp_path):
     db = tmp_path / "h.db"
     AttemptStore(db).close()
     con = sqlite3.connect(db)
-    con.execute("UPDATE meta SET value = '2' WHERE key = 'schema_version'")
+    con.execute(f"UPDATE meta SET value = '{SCHEMA_VERSION + 1}' WHERE key = 'schema_version'")
     con.commit()
     con.close()
     before = db.read_bytes()
-    with pytest.raises(RecordsError, match=r"schema version 2, .* newer controller"):
+    with pytest.raises(RecordsError, match=rf"schema version {SCHEMA_VERSION + 1}, .* newer"):
         AttemptStore(db)
     assert db.read_bytes() == before
 
@@ -234,3 +237,116 @@ def test_a_read_only_file_or_folder_is_refused_for_writing_but_can_be_read(tmp_p
             AttemptStore(folder / "new.db")
         with AttemptStore(db, readonly=True) as store:  # no -shm can be made: immutable
             assert len(store.attempts()) == 2
+
+
+def _picture(width=1280, height=720):
+    """A test card: a left-to-right ramp in red, top-to-bottom in green, blue constant."""
+    u = np.linspace(0, 255, width)[None, :].repeat(height, 0)
+    v = np.linspace(0, 255, height)[:, None].repeat(width, 1)
+    return np.stack([u, v, np.full_like(u, 60)], axis=2).round().astype(np.uint8)
+
+
+def _decode(data: bytes) -> np.ndarray:
+    rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), 1), cv2.COLOR_BGR2RGB)
+    return rgb.astype(float)
+
+
+def test_an_attempts_images_round_trip_as_a_960_view_and_a_240_thumbnail(tmp_path):
+    db = tmp_path / "h.db"
+    card = _picture()
+    with AttemptStore(db) as store:
+        assert store.schema_version == SCHEMA_VERSION == 2
+        a = store.start_attempt(store.start_run("sim", "paper"), 0, {})
+        b = store.start_attempt(store.start_run("sim", "paper"), 1, {})
+        assert store.images(a) == [] and store.image(a) is None
+        store.save_image(a, "aligned", card)
+        store.save_image(a, "aligned", card)  # saved again: replaced, not added
+        store.save_image(a, "cut", card[:100, :200])  # small: kept at its size
+        with pytest.raises(ValueError, match=r"\(H, W, 3\) uint8"):
+            store.save_image(b, "aligned", card[..., 0])
+        with pytest.raises(sqlite3.IntegrityError):  # no such attempt
+            store.save_image(999, "aligned", card)
+    with AttemptStore(db, readonly=True) as store:  # read-only reads them too
+        images = store.images(a)
+        image = store.image(a)
+        assert store.image(a, "nothing") is None and store.images(b) == []
+    assert [i.kind for i in images] == ["aligned", "cut"] and images[0] == image
+    assert isinstance(image, AttemptImage) and image.attempt_id == a
+    assert (image.width, image.height) == (960, 540)
+    full, thumb = _decode(image.jpeg), _decode(image.thumb)
+    assert full.shape == (540, 960, 3) and thumb.shape == (135, 240, 3)
+    # The picture itself, scaled (JPEG quality 80 loses a little).
+    expected = cv2.resize(card, (960, 540), interpolation=cv2.INTER_AREA).astype(float)
+    assert np.abs(full - expected).mean() < 2.0
+    small = cv2.resize(card, (240, 135), interpolation=cv2.INTER_AREA).astype(float)
+    assert np.abs(thumb - small).mean() < 3.0
+    assert (images[1].width, images[1].height) == (200, 100)
+    assert _decode(images[1].thumb).shape == (100, 200, 3)
+
+
+def _version_1(path, attempts=2):
+    """A database as the version-1 controller wrote it (the tables without ``images``)."""
+    con = sqlite3.connect(path)
+    con.execute("PRAGMA journal_mode=WAL")
+    con.executescript(_SCHEMA + "INSERT INTO meta VALUES ('schema_version', '1');")
+    con.execute("INSERT INTO runs VALUES (1, 0.0, 'sim', 'paper', '{}')")
+    for i in range(attempts):
+        con.execute(
+            "INSERT INTO attempts (run_id, target_id, target, started_at, outcome)"
+            " VALUES (1, ?, '{}', 0.0, 'success')", (i,)
+        )
+    con.commit()
+    con.close()
+    return path
+
+
+def _tables(path):
+    con = sqlite3.connect(path)
+    try:
+        names = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+        version = con.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()[0]
+        return names, version
+    finally:
+        con.close()
+
+
+def test_a_version_1_database_is_read_as_it_is_and_migrated_when_written(tmp_path):
+    db = _version_1(tmp_path / "v1.db")
+    before = db.read_bytes()
+    with AttemptStore(db, readonly=True) as store:  # read-only: no images, nothing written
+        assert store.schema_version == 1
+        assert len(store.attempts()) == 2
+        assert store.images(1) == [] and store.image(1) is None
+    assert db.read_bytes() == before and "images" not in _tables(db)[0]
+    with AttemptStore(db) as store:  # read-write: migrated in place, the rows kept
+        assert store.schema_version == 2
+        assert [r.target_id for r in store.attempts()] == [0, 1]
+        store.save_image(1, "aligned", _picture(320, 240))
+        assert store._db.execute("PRAGMA synchronous").fetchone()[0] == 2  # FULL
+    assert _tables(db) == (set(_tables(db)[0]) | {"images"}, "2")
+    with AttemptStore(db, readonly=True) as store:
+        assert store.schema_version == 2 and store.image(1).width == 320
+    # The migration is one transaction: a failure inside it leaves version 1 as it was.
+    again = _version_1(tmp_path / "again.db")
+    con = sqlite3.connect(again)
+    con.execute("CREATE TRIGGER no_update BEFORE UPDATE ON meta BEGIN SELECT RAISE(ABORT, 'no');"
+                " END")
+    con.commit()
+    con.close()
+    with pytest.raises(RecordsError, match=r"cannot migrate schema version 1 to 2 \(no\)"):
+        AttemptStore(again)
+    assert _tables(again) == ({"meta", "runs", "attempts", "stages"}, "1")
+    with AttemptStore(again, readonly=True) as store:
+        assert len(store.attempts()) == 2
+
+
+def test_a_version_2_database_without_its_images_table_is_damaged(tmp_path):
+    db = tmp_path / "h.db"
+    AttemptStore(db).close()
+    con = sqlite3.connect(db)
+    con.execute("DROP TABLE images")
+    con.commit()
+    con.close()
+    for readonly in (False, True):
+        with pytest.raises(RecordsError, match=r"h\.db: damaged: no table images"):
+            AttemptStore(db, readonly=readonly)

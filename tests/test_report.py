@@ -117,6 +117,11 @@ def test_report_numbers_match_the_fixture(db):
     }
     assert rates["bottom"]["rate"] == pytest.approx(3 / 5)
     assert rates["whole"]["rate"] == pytest.approx(2 / 7)
+    # each rate with its 95 % Wilson interval (tests/test_stats.py checks the numbers)
+    assert (rates["bottom"]["lo"], rates["bottom"]["hi"]) == pytest.approx((0.230724, 0.882379),
+                                                                           abs=1e-6)
+    assert (rates["whole"]["lo"], rates["whole"]["hi"]) == pytest.approx((0.082219, 0.641066),
+                                                                          abs=1e-6)
     m = rep["mean_obstacles"]
     assert m["bottom"] == {"failure": pytest.approx(2.0), "success": pytest.approx(5 / 3)}
     assert m["central"] == {"failure": pytest.approx(3.0), "success": pytest.approx(1.5)}
@@ -141,6 +146,9 @@ def test_report_numbers_match_the_fixture(db):
     assert reasons["central"]["reasons"]["obstacle_captured"]["paper_category"] == "central.3"
     assert reasons["top"]["reasons"]["fingers_not_closed"]["share"] == 1.0
     assert reasons["whole"]["reasons"]["driver_fault"]["paper_category"] is None
+    assert compute([])["success_rates"]["top"] == {
+        "attempts": 0, "successes": 0, "rate": None, "lo": None, "hi": None
+    }
     # One run only.
     only = compute(load(db, [2]))
     assert (only["attempts"], only["successes"], only["runs"]) == (2, 0, 1)
@@ -149,8 +157,8 @@ def test_report_numbers_match_the_fixture(db):
 def test_report_text_lays_out_the_three_tables(db):
     text = format_report(compute(load(db)))
     assert "7 finished attempts in 2 runs (1 interrupted, 1 in progress: not counted)" in text
-    assert "  bottom layer             3         5    60.0 %" in text
-    assert "  whole process            2         7    28.6 %" in text
+    assert "  bottom layer             3         5    60.0 %     23.1-88.2 %" in text
+    assert "  whole process            2         7    28.6 %      8.2-64.1 %" in text
     assert "  obstacles, bottom layer               2.0            1.7" in text
     assert "  obstacles, central layers             3.0            1.5" in text
     assert "  manipulation time, s                  3.6            5.5" in text
@@ -163,6 +171,7 @@ def test_report_cli_json_and_png(db, tmp_path, capsys):
     assert main(["report", "--db", str(db), "--json", "--png", str(png)]) == 0
     rep = json.loads(capsys.readouterr().out)
     assert rep["schema"] == 1 and rep["success_rates"]["central"]["successes"] == 2
+    assert set(rep["success_rates"]["top"]) == {"attempts", "successes", "rate", "lo", "hi"}
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert main(["report", "--db", str(db)]) == 0
     assert "Failure reasons by stage (Table 2)" in capsys.readouterr().out

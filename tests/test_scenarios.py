@@ -184,6 +184,48 @@ def test_a_swinging_berry_is_realigned(tmp_path: Path) -> None:
     assert_recorded(run)
 
 
+def test_an_attempt_stores_its_aligned_picture_without_an_extra_capture(
+    tmp_path: Path,
+) -> None:
+    """The ``aligned`` picture is the last alignment frame with the settled target box and
+    the occupancy its plan was made from drawn over it; no frame is captured for it."""
+    import cv2
+
+    from harvester.perception.overlay import attempt_picture
+
+    def after_align(state: str, ctx: Any, robot: SimRobot, seen: dict[str, Any]) -> None:
+        if state == "separate.bottom_push" and "picture" not in seen:
+            frame, target = ctx.frame, ctx.attempt.target
+            seen["frame_id"], seen["captures"] = frame.frame_id, robot.camera.frame_count
+            seen["picture"] = attempt_picture(
+                frame.rgb, frame.intrinsics, ctx.devices.camera_to_arm,
+                (target.box.lo, target.box.hi), target.occupancy,
+            )
+            seen["plain"] = attempt_picture(
+                frame.rgb, frame.intrinsics, ctx.devices.camera_to_arm, None, None
+            )
+
+    run = harvest(tmp_path, hook=after_align, scenario="obstacle_below")
+    rec = run.records[0]
+    corrections = rec.stages["align"].detail["corrections_mm"]
+    # One detection frame, one per alignment step, and the picture is on the last of them.
+    assert run.seen["captures"] == 1 + len(corrections) == run.seen["frame_id"]
+    with AttemptStore(tmp_path / "paper.db", readonly=True) as store:
+        image = store.image(rec.id)
+        assert [i.kind for i in store.images(rec.id)] == ["aligned"]
+    assert image is not None and (image.width, image.height) == (960, 540)
+    full = cv2.cvtColor(cv2.imdecode(np.frombuffer(image.jpeg, np.uint8), 1), cv2.COLOR_BGR2RGB)
+    thumb = cv2.imdecode(np.frombuffer(image.thumb, np.uint8), 1)
+    assert full.shape == (540, 960, 3) and thumb.shape == (135, 240, 3)
+    expected = run.seen["picture"].astype(float)
+    assert np.abs(full - expected).mean() < 3.0  # that picture, up to the JPEG's loss
+    drawn = np.any(run.seen["picture"] != run.seen["plain"], axis=2)  # the overlay's pixels
+    assert drawn.sum() > 500
+    off_overlay = np.abs(full - run.seen["plain"].astype(float))[drawn].mean()
+    assert np.abs(full - expected)[drawn].mean() < off_overlay / 3  # the overlay is there
+    assert np.asarray(rec.occupancy, dtype=bool)[3].any()  # blocks of layer 4 drawn
+
+
 def test_an_injected_sensor_fault_aborts_safely_and_the_next_target_is_tried(
     tmp_path: Path,
 ) -> None:

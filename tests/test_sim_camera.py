@@ -145,7 +145,7 @@ def test_show_writes_pictures(tmp_path) -> None:
     from sim_drivers.show import show
 
     paths = show(1, "murano", tmp_path)
-    assert [p.name for p in paths] == ["rgb.png", "depth.png", "overview.png"]
+    assert [p.name for p in paths] == ["rgb.png", "depth.png", "overview.png", "overlay.png"]
     assert all(p.stat().st_size > 10_000 for p in paths)
 
 

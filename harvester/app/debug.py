@@ -13,7 +13,9 @@ path of the motion about to start. Commands at the ``(harvester)`` prompt:
     clear [STATE]       remove one breakpoint, or all
     print (p) [NAME]    the context, or one of its fields (``p attempt.target.centre``)
     show                the pause's view again
-    save [FILE]         a picture (PNG): the RoI blocks, the plan and the next motion
+    save [FILE]         a picture (PNG): the RoI blocks, the plan and the next motion,
+                        and beside it (FILE-camera.png) the camera view with the target
+                        and its occupied blocks drawn over it
     abort (a)           abort the current attempt safely (the machine's ``abort``: open,
                         retreat straight down, record ``operator_abort``), then go on
     quit (q)            stop safely (retreat, record the attempt as interrupted) and leave
@@ -387,6 +389,26 @@ class Debugger:
             self._say(f"cannot save the picture: {exc}")
             return
         self._say(f"picture saved: {out}")
+        if ctx is not None and getattr(ctx, "frame", None) is not None:
+            self._save_camera(out.with_name(out.stem + "-camera.png"), ctx, box, occupancy)
+
+    def _save_camera(self, path: Path, ctx: Any, box: Any, occupancy: Any) -> None:
+        """The camera view beside the picture: the last frame the perception ran on, with
+        the target box and its occupied blocks drawn over it (``harvester.perception.overlay``)."""
+        import cv2
+
+        from harvester.perception.overlay import attempt_picture
+
+        frame = ctx.frame
+        try:
+            rgb = attempt_picture(frame.rgb, frame.intrinsics, ctx.devices.camera_to_arm, box,
+                                  occupancy, max_width=frame.intrinsics.width)
+            if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
+                raise OSError(f"could not write {path}")
+        except (ValueError, OSError, cv2.error) as exc:
+            self._say(f"cannot save the camera view: {exc}")
+            return
+        self._say(f"camera view saved: {path}")
 
     # ------------------------------------------------------------------ the end
 

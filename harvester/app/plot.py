@@ -14,42 +14,14 @@ from typing import Any
 import numpy as np
 
 from harvester.errors import DataError
-from harvester.perception.roi import block_name
+from harvester.perception.roi import block_bounds, block_name
 from harvester.records import AttemptRecord, AttemptStore
 
 LAYER_COLOURS = ("#d95f02", "#7570b3", "#1b9e77", "#66a61e")  # layers 1 to 4
-CALYX_BLANK = 0.2
 
 
 class PlotError(DataError):
     """The picture cannot be drawn (no such attempt, no database); one line for the CLI."""
-
-
-def block_bounds(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """The 36 RoI blocks of a target box as ``(4, 3, 3, 2, 3)``: ``[layer - 1, row,
-    column]`` -> ``(min corner, max corner)`` (DESIGN.md sec. 4; layer 1's central block
-    starts ``0.2 h`` above the box)."""
-    lo = np.asarray(lo, dtype=float).reshape(3)
-    hi = np.asarray(hi, dtype=float).reshape(3)
-    w, d, h = hi - lo
-    xs = (lo[0] - w, lo[0], hi[0], hi[0] + w)
-    ys = (lo[1] - d, lo[1], hi[1], hi[1] + d)
-    zs = (
-        (hi[2], hi[2] + h),
-        (lo[2] + h / 2, hi[2]),
-        (lo[2], lo[2] + h / 2),
-        (lo[2] - 2 * h, lo[2]),
-    )
-    out = np.empty((4, 3, 3, 2, 3))
-    for layer in range(4):
-        for row in range(3):
-            for col in range(3):
-                z0, z1 = zs[layer]
-                if layer == 0 and row == 1 and col == 1:
-                    z0 = hi[2] + CALYX_BLANK * h
-                out[layer, row, col, 0] = (xs[col], ys[row], z0)
-                out[layer, row, col, 1] = (xs[col + 1], ys[row + 1], z1)
-    return out
 
 
 def _cuboid_faces(a: np.ndarray, b: np.ndarray) -> list[list[tuple[float, float, float]]]:
@@ -278,3 +250,11 @@ def _plot_attempt_command(args: Any, config: Any) -> int:
         print(f"note: attempt {record.id} has no stored plan: blocks only", file=sys.stderr)
     print(path)
     return 0
+
+
+def attempt_png(record: AttemptRecord) -> bytes:
+    """:func:`plot_attempt`'s picture as PNG bytes (for a page that embeds it); a
+    :class:`PlotError` when the record has neither a target box nor a plan."""
+    from harvester.app.charts import png_bytes
+
+    return png_bytes(lambda path: plot_attempt(record, path))

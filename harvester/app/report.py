@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from harvester.app.stats import interval_text, wilson
 from harvester.errors import DataError
 from harvester.records import AttemptRecord, AttemptStore, FailureReason, Outcome
 from harvester.stages import FAILURE_STAGES, SEPARATION_STAGES
@@ -71,8 +72,17 @@ def _mean(values: list[float]) -> float | None:
     return float(np.mean(values)) if values else None
 
 
-def _rate(successes: int, attempts: int) -> float | None:
-    return successes / attempts if attempts else None
+def _rate(successes: int, attempts: int) -> dict[str, Any]:
+    """A success rate with its 95 % Wilson interval (``lo``, ``hi``; ``None`` with the rate
+    when there were no attempts)."""
+    ci = wilson(successes, attempts)
+    return {
+        "attempts": attempts,
+        "successes": successes,
+        "rate": successes / attempts if attempts else None,
+        "lo": None if ci is None else ci[0],
+        "hi": None if ci is None else ci[1],
+    }
 
 
 def compute(records: Iterable[AttemptRecord]) -> dict[str, Any]:
@@ -91,11 +101,7 @@ def compute(records: Iterable[AttemptRecord]) -> dict[str, Any]:
             if stage in r.stages and r.stages[stage].outcome is Outcome.SUCCESS
         ]
         ok_ids = {r.id for r in ok}
-        rates[stage] = {
-            "attempts": len(with_obstacles),
-            "successes": len(ok),
-            "rate": _rate(len(ok), len(with_obstacles)),
-        }
+        rates[stage] = _rate(len(ok), len(with_obstacles))
         table1[stage] = {
             "failure": _mean(
                 [obstacles[r.id][stage] for r in with_obstacles if r.id not in ok_ids]
@@ -104,11 +110,7 @@ def compute(records: Iterable[AttemptRecord]) -> dict[str, Any]:
         }
     picked = [r for r in finished if r.outcome is Outcome.SUCCESS]
     failed = [r for r in finished if r.outcome is Outcome.FAILURE]
-    rates["whole"] = {
-        "attempts": len(finished),
-        "successes": len(picked),
-        "rate": _rate(len(picked), len(finished)),
-    }
+    rates["whole"] = _rate(len(picked), len(finished))
     table1["whole"] = {
         "failure": _mean([sum(obstacles[r.id].values()) for r in failed]),
         "success": _mean([sum(obstacles[r.id].values()) for r in picked]),
@@ -127,7 +129,7 @@ def compute(records: Iterable[AttemptRecord]) -> dict[str, Any]:
                 name: {
                     "count": n,
                     "share": n / len(in_stage),
-                    "paper_category": _category(name),
+                    "paper_category": paper_category(name),
                 }
                 for name, n in sorted(counts.items(), key=lambda kv: (-kv[1], kv[0]))
             },
@@ -149,7 +151,8 @@ def compute(records: Iterable[AttemptRecord]) -> dict[str, Any]:
     }
 
 
-def _category(name: str) -> str | None:
+def paper_category(name: str) -> str | None:
+    """The paper's Table 2 category (``"<stage>.<n>"``) of a failure reason name, if any."""
     try:
         return FailureReason(name).paper_category
     except ValueError:
@@ -188,12 +191,14 @@ def format_report(rep: dict[str, Any], title: str = "harvest report") -> str:
     )
     out.append("")
     out.append("Success rates (Fig. 12; a stage counts the attempts with obstacles in it)")
-    out.append(f"  {'stage':<16s} {'successes':>9s} {'attempts':>9s} {'rate':>9s}")
+    out.append(
+        f"  {'stage':<16s} {'successes':>9s} {'attempts':>9s} {'rate':>9s} {'95 % interval':>15s}"
+    )
     for stage in (*STAGES, "whole"):
         s = rep["success_rates"][stage]
         out.append(
             f"  {STAGE_TITLES[stage]:<16s} {s['successes']:>9d} {s['attempts']:>9d} "
-            f"{_pct(s['rate']):>9s}"
+            f"{_pct(s['rate']):>9s} {interval_text(s['successes'], s['attempts']):>15s}"
         )
     out.append("")
     out.append("Average number of obstacles and manipulation time (Table 1)")
@@ -227,29 +232,24 @@ def format_report(rep: dict[str, Any], title: str = "harvest report") -> str:
 
 
 def draw_success_rates(rep: dict[str, Any], path: str | Path, title: str | None = None) -> Path:
-    """The success rates as a bar chart (PNG), like the paper's Fig. 12."""
-    from harvester.app.charts import png_figure
+    """The success rates as a bar chart (PNG), like the paper's Fig. 12: each bar with its
+    95 % Wilson interval and the number of attempts it stands on."""
+    from harvester.app.charts import png_figure, rate_bars
 
     stages = (*STAGES, "whole")
-    labels = ["bottom layer", "central layers", "top layer", "whole process"]
-    rates = [rep["success_rates"][s]["rate"] for s in stages]
+    labels = [STAGE_TITLES[s] for s in stages]
+    counts = [
+        (rep["success_rates"][s]["successes"], rep["success_rates"][s]["attempts"])
+        for s in stages
+    ]
     with png_figure(path, (6.4, 4.0)) as fig:
         ax = fig.subplots()
-        heights = [0.0 if r is None else 100.0 * r for r in rates]
-        bars = ax.bar(labels, heights, color=["#6a9f58", "#4f7fb0", "#c0504d", "#7f6084"])
-        for bar, stage, r in zip(bars, stages, rates, strict=True):
-            s = rep["success_rates"][stage]
-            text = "n/a" if r is None else f"{100 * r:.1f} %"
-            ax.annotate(
-                f"{text}\n{s['successes']}/{s['attempts']}",
-                (bar.get_x() + bar.get_width() / 2, bar.get_height()),
-                ha="center",
-                va="bottom",
-                fontsize=9,
-            )
+        rate_bars(ax, range(len(stages)), counts, 0.8,
+                  colour=["#6a9f58", "#4f7fb0", "#c0504d", "#7f6084"], fontsize=9)
+        ax.set_xticks(range(len(stages)), labels)
         ax.set_ylim(0, 115)
         ax.set_ylabel("success rate (%)")
-        ax.set_title(title or f"Success rates ({rep['attempts']} attempts)")
+        ax.set_title(title or f"Success rates ({rep['attempts']} attempts; 95 % intervals)")
         ax.spines[["top", "right"]].set_visible(False)
     return Path(path)
 
@@ -271,6 +271,12 @@ def add_subcommands(sub: Any) -> None:
     add_int(p, "--run", many=True, help="only this run (repeatable)")
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
     p.add_argument("--png", metavar="FILE", help="also draw the success rates as a bar chart")
+    p.add_argument(
+        "--html",
+        metavar="FILE",
+        help="also write the report as one self-contained page (tables, chart, every attempt "
+        "with its pictures)",
+    )
     p.set_defaults(func=_report_command)
 
 
@@ -281,6 +287,7 @@ def _report_command(args: Any, config: Any) -> int:
 
     records = load(args.db, args.run)
     png = output_file(args.png, "--png") if args.png else None
+    page = output_file(args.html, "--html") if args.html else None
     rep = compute(records)
     if args.json:
         print(json.dumps(rep, sort_keys=True))
@@ -290,4 +297,10 @@ def _report_command(args: Any, config: Any) -> int:
         path = draw_success_rates(rep, png)
         if not args.json:
             print(f"\nsuccess-rate chart: {path}")
+    if page is not None:
+        from harvester.app.html_report import write_report
+
+        path = write_report(args.db, records, rep, page)
+        if not args.json:
+            print(f"\nreport page: {path}")
     return 0

@@ -57,6 +57,27 @@ def _edges(lo: np.ndarray, hi: np.ndarray, axis: int) -> tuple[float, float, flo
     return a - size, a, b, b + size
 
 
+def block_bounds(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The 36 blocks' ``(min, max)`` corners, shape ``(4, 3, 3, 2, 3)`` indexed like the
+    counts of :func:`harvester.perception.roi.count_blocks` (``[layer - 1, row, column]``)."""
+    lo = np.asarray(lo, dtype=float).reshape(3)
+    hi = np.asarray(hi, dtype=float).reshape(3)
+    xe = _edges(lo, hi, _COLUMN_AXIS)
+    ye = _edges(lo, hi, _ROW_AXIS)
+    z0, z1 = float(lo[2]), float(hi[2])
+    h = z1 - z0
+    # Layer 1 on top down to layer 4 below the target (its central block: the calyx blank).
+    ze = ((z1, z1 + h), (z0 + 0.5 * h, z1), (z0, z0 + 0.5 * h), (z0 - 2.0 * h, z0))
+    out = np.empty((4, 3, 3, 2, 3))
+    for layer, (za, zb) in enumerate(ze):
+        for row in range(3):
+            for col in range(3):
+                out[layer, row, col, 0] = (xe[col], ye[row], za)
+                out[layer, row, col, 1] = (xe[col + 1], ye[row + 1], zb)
+    out[0, 1, 1, 0, 2] = z1 + CALYX_BLANK * h
+    return out
+
+
 def _within(values: np.ndarray, a: float, b: float) -> np.ndarray:
     """Boolean mask of ``values`` that may lie in ``[a, b)``: a superset, never a miss.
 

@@ -14,10 +14,12 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
 
 import numpy as np
 
 from harvester.app.cli.options import add_config, add_cultivar, add_seed, output_file
+from harvester.app.progress import Progress
 from harvester.config import Config
 from harvester.errors import DataError
 from harvester.hardware import Devices
@@ -25,6 +27,18 @@ from harvester.hardware import Devices
 
 def _progress(text: str) -> None:
     print(text, file=sys.stderr, flush=True)
+
+
+def _pose_bar(poses: int, desc: str) -> tuple[Progress, Callable[[str], None]]:
+    """A progress bar over the routine's ``poses``, and the routine's ``progress``
+    callback (one line per pose, shown above the bar)."""
+    bar = Progress(poses, desc, "poses")
+
+    def pose_done(text: str) -> None:
+        bar.write(text)
+        bar.update()
+
+    return bar, pose_done
 
 
 def _devices(args: argparse.Namespace, config: Config) -> Devices:
@@ -54,8 +68,10 @@ def _extrinsics(args: argparse.Namespace, config: Config) -> int:
 
     out = output_file(args.out)  # before the arm moves through its poses
     devices = _devices(args, config)
+    bar, pose_done = _pose_bar(config.calibration.poses, "calibrate")
     try:
-        result = run_extrinsics(devices, config, progress=_progress)
+        with bar:
+            result = run_extrinsics(devices, config, progress=pose_done)
         cal = result.calibration(devices, config)
     except CalibrationFailed as exc:
         print(f"harvester: calibration failed: {exc}", file=sys.stderr)
@@ -102,7 +118,9 @@ def _check(args: argparse.Namespace, config: Config) -> int:
         else:
             transform, what = devices.camera_to_arm, f"the {devices.name} backend's own"
         _progress(f"checking the camera-to-arm transform of {what}")
-        result = run_check(devices, config, transform, progress=_progress)
+        bar, pose_done = _pose_bar(config.calibration.check_poses, "check")
+        with bar:
+            result = run_check(devices, config, transform, progress=pose_done)
     except CalibrationFailed as exc:
         print(f"harvester: calibration check failed: {exc}", file=sys.stderr)
         return 1

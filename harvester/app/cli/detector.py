@@ -16,9 +16,10 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -31,33 +32,21 @@ from harvester.app.cli.options import (
     output_dir,
     output_file,
 )
+from harvester.app.progress import Progress
 from harvester.config import Config
 from harvester.errors import DataError
 
 
-class _Bar:
-    """A one-line progress bar on stderr (a line per tenth when stderr is not a terminal)."""
-
-    def __init__(self, label: str) -> None:
-        self.label = label
-        self.tty = sys.stderr.isatty()
-        self.t0 = time.perf_counter()
-        self.last_tenth = -1
-
-    def __call__(self, step: int, steps: int, loss: float) -> None:
-        frac = step / max(1, steps)
-        eta = (time.perf_counter() - self.t0) / max(frac, 1e-9) * (1 - frac)
-        text = (f"{self.label} [{'#' * int(30 * frac):<30}] {step}/{steps} "
-                f"loss {loss:.3f} eta {eta:4.0f} s")
-        if self.tty:
-            print("\r" + text, end="\n" if step == steps else "", file=sys.stderr, flush=True)
-        elif int(10 * frac) != self.last_tenth or step == steps:
-            self.last_tenth = int(10 * frac)
-            print(text, file=sys.stderr, flush=True)
-
-
 def _workers(n: int | None) -> int:
     return n or default_workers()
+
+
+def _rendered(jobs: list[tuple[int, str]], workers: int, desc: str) -> Iterator[Any]:
+    """The simulated samples of ``jobs``, with a progress bar over the frames."""
+    from sim_drivers import dataset as simds
+
+    with Progress(len(jobs), desc, "frames") as bar:
+        yield from bar.track(simds.sim_samples(jobs, workers))
 
 
 def _command(args: argparse.Namespace) -> str:
@@ -91,9 +80,9 @@ def _train(args: argparse.Namespace, config: Config) -> int:
               file=sys.stderr, flush=True)
         train_jobs = simds.sim_jobs(args.sim)
         targets = [ds.make_targets(s, meta.scale)
-                   for s in simds.sim_samples(train_jobs, workers)]
-        heldout = list(simds.sim_samples(simds.sim_jobs(args.heldout, simds.HELDOUT_SEEDS[0]),
-                                         workers))
+                   for s in _rendered(train_jobs, workers, "rendering")]
+        heldout = list(_rendered(simds.sim_jobs(args.heldout, simds.HELDOUT_SEEDS[0]),
+                                 workers, "rendering held-out"))
         source = f"sim: {args.sim} frames, seeds {train_jobs[0][0]}..{train_jobs[-1][0]}"
     else:
         root = Path(args.data)
@@ -102,15 +91,22 @@ def _train(args: argparse.Namespace, config: Config) -> int:
         order = rng.permutation(len(names))
         n_held = max(1, len(names) // 10) if len(names) > 1 else 0
         held = {names[i] for i in order[:n_held]}
-        targets = [ds.make_targets(ds.read_sample(root, n), meta.scale)
-                   for n in names if n not in held]
+        with Progress(len(names) - n_held, "reading", "frames") as bar:
+            targets = [ds.make_targets(ds.read_sample(root, n), meta.scale)
+                       for n in bar.track([n for n in names if n not in held])]
         heldout = [ds.read_sample(root, n) for n in sorted(held)]
         source = f"data: {root} ({len(targets)} training, {len(heldout)} held out)"
     params = TrainParams(epochs=args.epochs, batch=args.batch, seed=args.seed,
                          max_steps=args.max_steps)
     print(f"training on {len(targets)} images ({source}), {params.epochs} epochs, "
           f"seed {params.seed}, {torch.get_num_threads()} threads", file=sys.stderr, flush=True)
-    result = train(targets, params, meta, progress=_Bar(f"training ({device})"), device=device)
+    with Progress(None, f"training ({device})", "steps") as bar:
+
+        def step(done: int, steps: int, loss: float) -> None:
+            bar.total = steps
+            bar.update(done - bar.n, loss=f"{loss:.3f}")
+
+        result = train(targets, params, meta, progress=step, device=device)
     meta = ModelMeta(
         scale=meta.scale, widths=meta.widths,
         trained=(("command", _command(args)), ("source", source), ("seed", str(params.seed)),
@@ -142,7 +138,7 @@ def _sim_dataset(args: argparse.Namespace, config: Config) -> int:
     first = simds.TRAIN_SEED0 if args.first_seed is None else args.first_seed
     jobs = simds.sim_jobs(args.frames, first)
     try:
-        n = ds.write_dataset(out, simds.sim_samples(jobs, _workers(args.workers)),
+        n = ds.write_dataset(out, _rendered(jobs, _workers(args.workers), "dataset"),
                              source=f"harvester sim dataset, seeds {jobs[0][0]}..{jobs[-1][0]}")
     except OSError as exc:
         raise DataError(f"--out {out}: cannot write the dataset: {exc.strerror or exc}") from None
@@ -164,7 +160,7 @@ def _sim_detectors(args: argparse.Namespace, config: Config) -> int:
     jobs = simds.sim_jobs(args.frames, simds.HELDOUT_SEEDS[0])
     print(f"rendering {len(jobs)} held-out simulated frames (seeds {jobs[0][0]}..{jobs[-1][0]}) "
           "...", file=sys.stderr, flush=True)
-    samples = list(simds.sim_samples(jobs, _workers(args.workers)))
+    samples = list(_rendered(jobs, _workers(args.workers), "rendering"))
     tallies = {"colour": evaluate_detector(colour, samples),
                "learned": evaluate_detector(learned, samples)}
     print(f"detectors on {len(samples)} held-out simulated frames "

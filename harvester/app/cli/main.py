@@ -10,10 +10,11 @@ its traceback.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from collections.abc import Sequence
 
-from harvester.config import load_config
+from harvester.config import Config, load_config
 from harvester.errors import EXIT_USAGE, UsageError, UserError
 
 __all__ = ["EXIT_USAGE", "UsageError", "build_parser", "main"]
@@ -43,17 +44,40 @@ def build_parser() -> argparse.ArgumentParser:
         prog="harvester", description="Strawberry-harvesting robot controller."
     )
     parser.add_argument("--config", metavar="FILE", help="TOML file merged over the defaults")
+    parser.add_argument("--log-format", choices=("console", "json", "auto"),
+                        help="logs on stderr as readable lines or JSON lines (overrides "
+                        "logging.format; auto: console on a terminal)")
+    parser.add_argument("--log-level", choices=("debug", "info", "warning", "error"),
+                        help="the least level logged (overrides logging.level)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for module in _command_modules():
         module.add_subcommands(sub)
     return parser
 
 
+def _with_log_options(config: Config, args: argparse.Namespace) -> Config:
+    """``--log-format`` and ``--log-level`` over the configuration's ``[logging]``."""
+    changes = {k: v for k, v in (("format", args.log_format), ("level", args.log_level)) if v}
+    if not changes:
+        return config
+    return dataclasses.replace(config, logging=dataclasses.replace(config.logging, **changes))
+
+
+def _configure_logging(config: Config) -> None:
+    """Every command's logs on stderr, whole lines above any progress bar (a command may
+    set up its own: the daemon's JSON lines on stdout)."""
+    from harvester.app.progress import log_stream
+    from harvester.logs import configure_logging
+
+    configure_logging(config.logging.format, config.logging.level, log_stream())
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)  # range checks of options raise a UsageError here
-        config = load_config(args.config)
+        config = _with_log_options(load_config(args.config), args)
+        _configure_logging(config)
         return int(args.func(args, config))
     except UserError as exc:
         print(f"harvester: error: {exc}", file=sys.stderr)

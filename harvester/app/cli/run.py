@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 
 from harvester.app.cli.options import add_config, add_cultivar, add_policy, add_seed
 from harvester.config import Config
@@ -14,10 +13,9 @@ def _run(args: argparse.Namespace, config: Config) -> int:
     import json
 
     from harvester.app.compose import format_summary, run_harvest
-    from harvester.logs import configure_logging
+    from harvester.app.progress import Progress
     from harvester.records import AttemptStore
 
-    configure_logging(config.logging.format, config.logging.level, sys.stderr)
     options = {"seed": args.seed, "cultivar": args.cultivar}
     if args.port:  # the serial backend's port (overrides serial.arm_port)
         options["port"] = args.port
@@ -31,16 +29,27 @@ def _run(args: argparse.Namespace, config: Config) -> int:
             )
         options["scenario"] = args.scenario
 
+    verbose = args.verbose or config.logging.level == "debug"
+
     def progress(state: str, ctx) -> None:
         attempt = None if ctx.attempt is None else ctx.attempt.record_id
-        print(
-            f"[{ctx.devices.clock():7.2f} s] {state}"
-            + (f" (attempt {attempt})" if attempt else ""),
-            file=sys.stderr,
-            flush=True,
-        )
+        if verbose:
+            bar.write(f"[{ctx.devices.clock():7.2f} s] {state}"
+                      + (f" (attempt {attempt})" if attempt else ""))
+        done = len(ctx.results)
+        if state == "align" and attempt:
+            bar.total = min(config.harvest.max_attempts, done + len(ctx.candidates))
+        elif state in ("done", "fault"):
+            bar.total = done
+        if done > bar.n or state in ("done", "fault"):
+            bar.update(done - bar.n, picked=sum(r.success for r in ctx.results))
 
-    with AttemptStore(args.db) as store:  # a database that is not ours: before any device
+    # the bar's total: unknown until the first detection, then the attempts done and the
+    # candidates left (at most harvest.max_attempts)
+    with (
+        AttemptStore(args.db) as store,  # a database that is not ours: before any device
+        Progress(None, "harvest", "attempts") as bar,
+    ):
         summary = run_harvest(
             config,
             backend=args.backend,
@@ -74,4 +83,6 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
         "(overrides serial.arm_port)",
     )
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.add_argument("--verbose", action="store_true",
+                   help="a line per state entry on stderr (also at log level debug)")
     p.set_defaults(func=_run)

@@ -19,9 +19,12 @@ def _sim_show(args: argparse.Namespace, config: Config) -> int:
 
 def _sim_accuracy(args: argparse.Namespace, config: Config) -> int:
     from harvester.app.evaluation.perception import PERCEPTION_SEEDS, evaluate, format_reports
+    from harvester.app.progress import Progress
 
     seeds = PERCEPTION_SEEDS[: args.frames]
-    reports = [evaluate(c, seeds, config) for c in args.cultivar or list(CULTIVARS)]
+    cultivars = args.cultivar or list(CULTIVARS)
+    with Progress(len(seeds) * len(cultivars), "accuracy", "frames") as bar:
+        reports = [evaluate(c, bar.track(seeds), config) for c in cultivars]  # type: ignore[arg-type]
     print(f"perception accuracy on simulated frames, seeds {seeds[0]}..{seeds[-1]}")
     print(format_reports(reports))
     return 0 if all(all(r.passes().values()) for r in reports) else 1

@@ -16,14 +16,15 @@ from __future__ import annotations
 import tempfile
 from collections import Counter
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from harvester.config import Config
+from harvester.records import AttemptImage, AttemptRecord
 from harvester.stages import SEPARATION_STAGES
 
 STAGES = SEPARATION_STAGES
@@ -55,6 +56,17 @@ class AttemptResult:
     stage_success: dict[str, bool]  # per stage, where it has an outcome
     manipulation_time_s: float
     damaged: int  # non-target berries hit harder than the damage threshold
+    # For the evaluation's page (harvester.app.html_report), not scored and not saved in
+    # results.json: the attempt's record and its camera picture at alignment.
+    record: AttemptRecord | None = field(default=None, compare=False, repr=False,
+                                         metadata={"saved": False})
+    image: AttemptImage | None = field(default=None, compare=False, repr=False,
+                                       metadata={"saved": False})
+
+    def saved(self) -> dict[str, Any]:
+        """The scored fields, as results.json keeps them."""
+        return {f.name: getattr(self, f.name) for f in fields(self)
+                if f.metadata.get("saved", True)}
 
 
 @dataclass(frozen=True)
@@ -65,16 +77,33 @@ class SceneJob:
     config: Config
 
 
-def _run_scene(job: SceneJob) -> list[AttemptResult]:
-    """One harvest (in a worker process); its attempts, scored."""
+def worker_log(log_dir: str | Path, job: SceneJob) -> Path:
+    """The file of a scene's logs (JSON lines) in ``log_dir``."""
+    return Path(log_dir) / f"{job.policy}-seed{job.seed}.jsonl"
+
+
+def _run_logged(job: SceneJob, log_dir: str | None) -> list[AttemptResult]:
+    """``_run_scene`` (in a worker process) with its logs, at ``logging.level``, in
+    :func:`worker_log`; without ``log_dir`` only its errors, on stderr (stdout is the
+    report)."""
     import sys
 
+    from harvester.logs import configure_logging, kept_logging, logging_to_file
+
+    if log_dir is None:
+        with kept_logging():
+            configure_logging(job.config.logging.format, "error", sys.stderr)
+            return _run_scene(job)
+    with logging_to_file(worker_log(log_dir, job), job.config.logging.level):
+        return _run_scene(job)
+
+
+def _run_scene(job: SceneJob) -> list[AttemptResult]:
+    """One harvest (in a worker process); its attempts, scored."""
     from harvester.app.compose import run_harvest
-    from harvester.logs import configure_logging
     from harvester.records import AttemptStore, Outcome
 
     config = job.config
-    configure_logging(config.logging.format, "warning", sys.stderr)  # stdout is the report
     damage: dict[int, int] = {}
     current: dict[str, Any] = {}
 
@@ -102,6 +131,7 @@ def _run_scene(job: SceneJob) -> list[AttemptResult]:
         )
         with AttemptStore(db, readonly=True) as store:
             records = store.attempts(summary["run_id"])
+            images = {rec.id: store.image(rec.id) for rec in records}
     out = []
     for rec in records:
         out.append(AttemptResult(
@@ -115,6 +145,8 @@ def _run_scene(job: SceneJob) -> list[AttemptResult]:
                            for s in STAGES if s in rec.stages},
             manipulation_time_s=float(rec.manipulation_time_s or 0.0),
             damaged=damage.get(rec.id, 0),
+            record=rec,
+            image=images[rec.id],
         ))
     return out
 
@@ -126,27 +158,36 @@ def run_evaluation(
     config: Config,
     workers: int = 1,
     progress: Callable[[SceneJob, list[AttemptResult]], None] | None = None,
+    log_dir: str | Path | None = None,
 ) -> dict[str, list[AttemptResult]]:
     """Every policy on every seed; the scored attempts per policy (in seed order).
-    ``progress`` is called as each scene finishes."""
-    jobs = [SceneJob(cultivar, int(s), p, config) for p in policies for s in seeds]
-    results: list[list[AttemptResult]] = []
+    ``progress`` is called as each scene finishes (in the order they finish; the scenes
+    are started seed by seed, every policy of a seed in turn). The scenes' logs go to
+    :func:`worker_log` files in ``log_dir`` (without it, only errors, on stderr)."""
+    jobs = [SceneJob(cultivar, int(s), p, config) for s in seeds for p in policies]
+    logs = None if log_dir is None else str(log_dir)
+    results: dict[int, list[AttemptResult]] = {}
 
-    def done(job: SceneJob, attempts: list[AttemptResult]) -> None:
-        results.append(attempts)
+    def done(i: int, attempts: list[AttemptResult]) -> None:
+        results[i] = attempts
         if progress is not None:
-            progress(job, attempts)
+            progress(jobs[i], attempts)
 
     if workers <= 1:
-        for job in jobs:
-            done(job, _run_scene(job))
+        for i, job in enumerate(jobs):
+            done(i, _run_logged(job, logs))
     else:
         with ProcessPoolExecutor(max_workers=workers) as pool:
-            for job, attempts in zip(jobs, pool.map(_run_scene, jobs), strict=True):
-                done(job, attempts)
+            futures = {pool.submit(_run_logged, job, logs): i for i, job in enumerate(jobs)}
+            try:
+                for future in as_completed(futures):
+                    done(futures[future], future.result())
+            except BaseException:  # a failed scene or Ctrl-C: start no more
+                pool.shutdown(wait=False, cancel_futures=True)
+                raise
     out: dict[str, list[AttemptResult]] = {p: [] for p in policies}
-    for job, attempts in zip(jobs, results, strict=True):
-        out[job.policy].extend(attempts)
+    for i, job in enumerate(jobs):
+        out[job.policy].extend(results[i])
     return out
 
 
@@ -194,9 +235,18 @@ def _pct(x: float | None) -> str:
     return "-" if x is None else f"{100 * x:.1f} %"
 
 
+def _rate_cell(successes: int, attempts: int) -> str:
+    """``"50.0 % (2/4; 15.0-85.0 %)"``: the rate, its counts and its 95 % Wilson interval."""
+    from harvester.app.stats import interval_text
+
+    rate = successes / attempts if attempts else None
+    return f"{_pct(rate)} ({successes}/{attempts}; {interval_text(successes, attempts)})"
+
+
 def format_comparison(cultivar: str, seeds: Sequence[int],
                       figures: dict[str, dict[str, Any]]) -> str:
-    """The policies side by side, with the paper's field figures."""
+    """The policies side by side, with the paper's field figures; each simulated rate with
+    its counts and 95 % Wilson interval."""
     policies = list(figures)
     paper = PAPER_FIGURES.get(cultivar, {})
     head = "| figure | " + " | ".join(
@@ -222,15 +272,13 @@ def format_comparison(cultivar: str, seeds: Sequence[int],
     for s in STAGES:
         row(
             f"{s} success (attempts with obstacles there)",
-            [f"{_pct(figures[p]['stages'][s]['success_rate'])} "
-             f"({figures[p]['stages'][s]['successes']}/{figures[p]['stages'][s]['attempts']})"
+            [_rate_cell(figures[p]["stages"][s]["successes"], figures[p]["stages"][s]["attempts"])
              for p in policies],
             [None if paper.get(p, {}).get(s) is None else f"{paper[p][s]:.1f} %"
              for p in policies],
         )
     row("whole-process success",
-        [f"{_pct(figures[p]['success_rate'])} ({figures[p]['successes']}/"
-         f"{figures[p]['attempts']})" for p in policies],
+        [_rate_cell(figures[p]["successes"], figures[p]["attempts"]) for p in policies],
         [None if paper.get(p, {}).get("whole") is None else f"{paper[p]['whole']:.1f} %"
          for p in policies])
     for case in ("success", "failure"):
@@ -268,43 +316,49 @@ def to_json(cultivar: str, seeds: Sequence[int], config: Config,
         "config": config_to_toml(config),
         "figures": {p: aggregate(a) for p, a in attempts.items()},
         "paper_figures": PAPER_FIGURES.get(cultivar),
-        "attempts": {p: [asdict(x) for x in a] for p, a in attempts.items()},
+        "attempts": {p: [x.saved() for x in a] for p, a in attempts.items()},
     }
 
 
 def draw_comparison(cultivar: str, figures: dict[str, dict[str, Any]], path: str | Path) -> Path:
     """Success rates per stage and whole process, policy by policy, beside the paper's
-    field figures where it gives them (hatched), like its Fig. 12 (PNG)."""
-    from harvester.app.charts import png_figure
+    field figures where it gives them (hatched), like its Fig. 12 (PNG). A simulated bar
+    carries its 95 % Wilson interval and its number of attempts; the paper does not give
+    the attempts behind its stage figures, so its bars have neither."""
+    from harvester.app.charts import png_figure, rate_bars
 
     groups = (*STAGES, "whole")
     labels = ["bottom layer", "central layers", "top layer", "whole process"]
     paper = PAPER_FIGURES.get(cultivar, {})
-    series: list[tuple[str, list[float | None], bool]] = []
+    series: list[tuple[str, list[Any], bool]] = []  # name, values, simulated
     for p, f in figures.items():
-        sim = [f["stages"][s]["success_rate"] for s in STAGES] + [f["success_rate"]]
-        series.append((f"{p} (simulation)", sim, False))
+        counts = [(f["stages"][s]["successes"], f["stages"][s]["attempts"]) for s in STAGES]
+        series.append((f"{p} (simulation)", [*counts, (f["successes"], f["attempts"])], True))
         if p in paper:
-            field = [None if paper[p].get(s) is None else paper[p][s] / 100 for s in groups]
-            series.append((f"{p} (paper, field)", field, True))
+            field = [paper[p].get(s) for s in groups]
+            series.append((f"{p} (paper, field)", field, False))
     width = 0.8 / max(1, len(series))
     colours = ["#c0504d", "#4f7fb0", "#6a9f58", "#7f6084"]
     with png_figure(path, (7.5, 4.2)) as fig:
         ax = fig.subplots()
-        for k, (name, values, hatched) in enumerate(series):
+        for k, (name, values, simulated) in enumerate(series):
             xs = [i + (k - (len(series) - 1) / 2) * width for i in range(len(groups))]
-            hs = [0.0 if v is None else 100 * v for v in values]
             colour = colours[(k // 2 if paper else k) % len(colours)]
-            bars = ax.bar(xs, hs, width, label=name, color=colour if not hatched else "white",
-                          edgecolor=colour, hatch="//" if hatched else None)
+            if simulated:
+                rate_bars(ax, xs, values, width, colour=colour, label=name, fontsize=7)
+                continue
+            hs = [0.0 if v is None else v for v in values]
+            bars = ax.bar(xs, hs, width, label=name, color="white", edgecolor=colour,
+                          hatch="//")
             for bar, v in zip(bars, values, strict=True):
-                ax.annotate("n/a" if v is None else f"{100 * v:.0f}",
-                            (bar.get_x() + bar.get_width() / 2, bar.get_height()),
+                ax.annotate("n/a" if v is None else f"{v:.0f} %",
+                            (bar.get_x() + bar.get_width() / 2, bar.get_height() + 1),
                             ha="center", va="bottom", fontsize=7)
         ax.set_xticks(range(len(groups)), labels)
-        ax.set_ylim(0, 110)
+        ax.set_ylim(0, 118)
         ax.set_ylabel("success rate (%)")
-        ax.set_title(f"{cultivar}: simulation vs the paper's field tests")
-        ax.legend(fontsize=8, frameon=False)
+        ax.set_title(f"{cultivar}: simulation (95 % intervals, n attempts) vs the paper's "
+                     "field tests", fontsize=10)
+        ax.legend(fontsize=7, frameon=False, ncol=2, loc="upper right")
         ax.spines[["top", "right"]].set_visible(False)
     return Path(path)
