@@ -445,7 +445,7 @@ class Debugger:
 
 
 def add_subcommands(sub: Any) -> None:
-    from harvester.app.cli.options import add_config, add_cultivar, add_policy, add_seed
+    from harvester.app.cli.options import add_config, add_cultivar, add_db, add_policy, add_seed
 
     p = sub.add_parser(
         "debug",
@@ -459,7 +459,7 @@ def add_subcommands(sub: Any) -> None:
     add_cultivar(p)
     add_seed(p)
     add_policy(p)
-    p.add_argument("--db", default="harvest.db", help="attempt database (SQLite)")
+    add_db(p)
     p.add_argument("--pictures", default=".", metavar="DIR", help="where 'save' writes")
     p.set_defaults(func=_debug_command)
 

@@ -224,7 +224,7 @@ def plot_attempt(record: AttemptRecord, out: str | Path) -> Path:
 
 
 def add_subcommands(sub: Any) -> None:
-    from harvester.app.cli.options import add_config
+    from harvester.app.cli.options import add_config, add_db
 
     p = sub.add_parser("plot", help="pictures from the attempt records")
     what = p.add_subparsers(dest="plot_command", required=True, metavar="WHAT")
@@ -233,7 +233,7 @@ def add_subcommands(sub: Any) -> None:
     )
     a.add_argument("id", type=int, help="attempt id (see harvester report / the database)")
     a.add_argument("--out", required=True, metavar="FILE.png", help="picture to write")
-    a.add_argument("--db", default="harvest.db", help="attempt database (SQLite)")
+    add_db(a)
     add_config(a)
     a.set_defaults(func=_plot_attempt_command)
 

@@ -260,14 +260,14 @@ def draw_success_rates(rep: dict[str, Any], path: str | Path, title: str | None 
 
 
 def add_subcommands(sub: Any) -> None:
-    from harvester.app.cli.options import add_config, add_int
+    from harvester.app.cli.options import add_config, add_db, add_int
 
     p = sub.add_parser(
         "report",
         help="the paper's tables (Fig. 12, Tables 1 and 2) from the attempt records",
     )
     add_config(p)
-    p.add_argument("--db", default="harvest.db", help="attempt database (SQLite)")
+    add_db(p)
     add_int(p, "--run", many=True, help="only this run (repeatable)")
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
     p.add_argument("--png", metavar="FILE", help="also draw the success rates as a bar chart")

@@ -93,6 +93,11 @@ def add_config(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", metavar="FILE", default=argparse.SUPPRESS)
 
 
+def add_db(p: argparse.ArgumentParser) -> None:
+    """``--db FILE``, the attempt database (default ``harvest.db``)."""
+    p.add_argument("--db", default="harvest.db", help="attempt database (SQLite)")
+
+
 def add_seed(p: argparse.ArgumentParser, help: str | None = "simulated scene seed",
              default: int | None = 1, flag: str = "--seed") -> None:
     add_int(p, flag, lo=SEED_MIN, default=default, help=help)

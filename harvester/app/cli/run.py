@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from harvester.app.cli.options import add_config, add_cultivar, add_policy, add_seed
+from harvester.app.cli.options import add_config, add_cultivar, add_db, add_policy, add_seed
 from harvester.config import Config
 from harvester.errors import UsageError
 
@@ -75,7 +75,7 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
         "--scenario", help="a hand-built simulated scene instead (see sim_drivers/scenarios.py)"
     )
     add_policy(p)
-    p.add_argument("--db", default="harvest.db", help="attempt database (SQLite)")
+    add_db(p)
     p.add_argument(
         "--port",
         metavar="PATH",

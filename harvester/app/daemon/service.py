@@ -608,6 +608,8 @@ def add_subcommands(sub: Any) -> None:
     """Add ``daemon`` and ``control`` to the ``harvester`` subcommand parsers."""
     import argparse
 
+    from harvester.app.cli.options import add_db
+
     p = sub.add_parser(
         "daemon",
         help="the headless service: harvest plant sections one after another",
@@ -616,7 +618,7 @@ def add_subcommands(sub: Any) -> None:
         "socket answers status, pause, resume, stop and next.",
     )
     p.add_argument("--config", metavar="FILE", default=argparse.SUPPRESS)
-    p.add_argument("--db", default="harvest.db", help="attempt database (SQLite)")
+    add_db(p)
     p.add_argument("--backend", help="hardware backend (default: backend.name, 'sim')")
     p.add_argument("--policy", default="paper", choices=("paper", "none"))
     p.add_argument("--cultivar", default="murano", help="simulated cultivar (sim platform)")
