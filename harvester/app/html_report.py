@@ -467,8 +467,12 @@ def write_evaluation(out: Path, cultivar: str, seeds: Sequence[int],
     columns = [Column(p, figures_as_report(figures[p]), cards[p], paper.get(p))
                for p in attempts]
     chart = png_bytes(lambda path: draw_comparison(cultivar, dict(figures), path))
+    from sim_drivers.version import describe
+
+    sim = describe()
     summary = [f"Simulated harvest of {len(seeds)} seeded {cultivar} scenes (seeds "
-               f"{seeds[0]}..{seeds[-1]}). Simulation results; the paper's figures are field "
+               f"{seeds[0]}..{seeds[-1]}; simulator version {sim['version']}, parameters "
+               f"{sim['digest']}). Simulation results; the paper's figures are field "
                "results (Xiong, Ge, From 2020, sec. 3.3)."]
     text = page(f"harvester evaluate: {cultivar}", summary, columns, chart)
     return _write(out / "index.html", text, "--out")

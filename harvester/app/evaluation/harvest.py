@@ -252,9 +252,13 @@ def format_comparison(cultivar: str, seeds: Sequence[int],
     head = "| figure | " + " | ".join(
         f"{p} (sim)" + (f" | {p} (paper, field)" if p in paper else "") for p in policies) + " |"
     cols = head.count("|") - 1
+    from sim_drivers.version import describe
+
+    sim = describe()
     lines = [
         f"Simulated harvest of {len(seeds)} seeded {cultivar} scenes "
-        f"(seeds {seeds[0]}..{seeds[-1]}). These are simulation results; the paper's "
+        f"(seeds {seeds[0]}..{seeds[-1]}; simulator version {sim['version']}, parameters "
+        f"{sim['digest']}). These are simulation results; the paper's "
         "figures are field results (Xiong, Ge, From 2020, sec. 3.3).",
         "",
         head,
@@ -307,10 +311,12 @@ def to_json(cultivar: str, seeds: Sequence[int], config: Config,
             attempts: dict[str, list[AttemptResult]]) -> dict[str, Any]:
     """Everything needed to repeat and re-score the run."""
     from harvester.config import config_to_toml
+    from sim_drivers.version import describe
 
     return {
         "schema": 1,
         "note": "simulation results; the paper's figures are field results",
+        "simulator": describe(),
         "cultivar": cultivar,
         "seeds": [int(s) for s in seeds],
         "config": config_to_toml(config),
