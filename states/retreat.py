@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from harvester.perception.roi import stage_obstacles
 from harvester.records import Outcome
 from states.actions import berry_kept, gripper_monitor, move_through, wait_for
 from states.context import AttemptSummary, Context
-from states.separate import obstacles, record
+from states.separate import record
 
 #: How long the IR sensors must miss the berry on the way to the punnet to call it lost, s.
 LOST_AFTER_S = 0.3
@@ -48,7 +49,7 @@ def finish(ctx: Context, success: bool) -> None:
             failure_stage=stage,
             manipulation_time_s=elapsed,
             stages=dict(attempt.stages),
-            obstacles=obstacles(attempt.target.occupancy),
+            obstacles=stage_obstacles(attempt.target.occupancy),
         )
     )
     ctx.attempt = None

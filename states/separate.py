@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from harvester.perception.roi import stage_obstacles
 from harvester.records import FailureReason, Outcome
 from states.actions import (
     StageAbort,
@@ -38,23 +39,11 @@ STAGE_OF = {
 }
 
 
-def obstacles(occupancy: np.ndarray) -> dict[str, int]:
-    """Occupied blocks per stage: layer 4; the outer blocks of layers 3 and 2; layer 1."""
-    occ = np.asarray(occupancy, dtype=bool)
-    outer = occ.copy()
-    outer[:, 1, 1] = False
-    return {
-        "bottom": int(occ[3].sum()),
-        "central": int(outer[1].sum() + outer[2].sum()),
-        "top": int(occ[0].sum()),
-    }
-
-
 def record(ctx: Context, stage: str, outcome: Outcome, **detail: object) -> None:
     attempt = ctx.attempt
     assert attempt is not None
     attempt.stages[stage] = outcome
-    n = obstacles(attempt.target.occupancy).get(stage, 0)
+    n = stage_obstacles(attempt.target.occupancy).get(stage, 0)
     ctx.store.record_stage(attempt.record_id, stage, outcome, n, detail or None)
 
 

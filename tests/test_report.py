@@ -195,10 +195,15 @@ def test_stage_obstacles_count_as_the_machine_records_them():
     from types import SimpleNamespace
 
     from harvester.app.report import stage_obstacles
-    from states.separate import obstacles
 
-    rng = np.random.default_rng(8)
-    for _ in range(50):
-        occupancy = rng.random((4, 3, 3)) < 0.4
-        record = SimpleNamespace(occupancy=occupancy.tolist(), stages={})
-        assert stage_obstacles(record) == obstacles(occupancy)
+    occupancy = np.zeros((4, 3, 3), dtype=bool)
+    occupancy[3, 0, 0] = occupancy[3, 1, 1] = True  # layer 4: two blocks, centre included
+    occupancy[2, 1, 1] = True  # the target's own column in layer 3: not an obstacle
+    occupancy[1, 0, 2] = occupancy[2, 2, 0] = True  # outer blocks of layers 2 and 3
+    occupancy[0, 1, 1] = True  # layer 1 centre (above the calyx): an obstacle
+    record = SimpleNamespace(occupancy=occupancy.tolist(), stages={})
+    assert stage_obstacles(record) == {"bottom": 2, "central": 2, "top": 1}
+    # without a stored occupancy, the counts recorded with the stages
+    stage = SimpleNamespace(obstacles=3)
+    assert stage_obstacles(SimpleNamespace(occupancy=None, stages={"central": stage})) == {
+        "bottom": 0, "central": 3, "top": 0}

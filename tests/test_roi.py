@@ -196,3 +196,16 @@ def test_count_blocks_matches_brute_force_on_a_large_random_cloud():
     p32 = pts.astype(np.float32)
     expected32, _ = brute_force(p32.astype(np.float64), LO, HI)
     np.testing.assert_array_equal(count_blocks(p32, LO, HI), expected32)
+
+
+def test_stage_obstacles_counts_layer_4_the_outer_middle_blocks_and_layer_1():
+    from harvester.perception.roi import stage_obstacles
+
+    occ = np.zeros((4, 3, 3), dtype=bool)
+    occ[3] = True  # all nine blocks of layer 4
+    occ[1, 1, 1] = occ[2, 1, 1] = True  # the target's own column: not counted
+    occ[1, 0, 0] = occ[2, 0, 1] = occ[2, 2, 2] = True
+    occ[0, 1, 1] = occ[0, 2, 0] = True
+    assert stage_obstacles(occ) == {"bottom": 9, "central": 3, "top": 2}
+    assert stage_obstacles(np.zeros((4, 3, 3), dtype=bool)) == {
+        "bottom": 0, "central": 0, "top": 0}

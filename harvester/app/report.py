@@ -32,6 +32,7 @@ import numpy as np
 
 from harvester.app.stats import interval_text, wilson
 from harvester.errors import DataError
+from harvester.perception.roi import stage_obstacles as roi_stage_obstacles
 from harvester.records import AttemptRecord, AttemptStore, FailureReason, Outcome
 from harvester.stages import FAILURE_STAGES, SEPARATION_STAGES
 
@@ -58,13 +59,7 @@ def stage_obstacles(record: AttemptRecord) -> dict[str, int]:
     if record.occupancy is not None:
         occ = np.asarray(record.occupancy, dtype=bool)
         if occ.shape == (4, 3, 3):
-            outer = occ.copy()
-            outer[:, 1, 1] = False
-            return {
-                "bottom": int(occ[3].sum()),
-                "central": int(outer[1].sum() + outer[2].sum()),
-                "top": int(occ[0].sum()),
-            }
+            return roi_stage_obstacles(occ)
     return {s: (record.stages[s].obstacles if s in record.stages else 0) for s in STAGES}
 
 

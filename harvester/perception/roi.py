@@ -191,6 +191,20 @@ def occupancy(
     return c >= t[:, None, None]
 
 
+def stage_obstacles(occupancy: np.ndarray) -> dict[str, int]:
+    """Occupied blocks per separation stage of a ``(4, 3, 3)`` occupancy: ``bottom`` layer 4;
+    ``central`` the outer blocks of layers 3 and 2 (the target's own column is not an
+    obstacle there); ``top`` layer 1."""
+    occ = np.asarray(occupancy, dtype=bool)
+    outer = occ.copy()
+    outer[:, 1, 1] = False
+    return {
+        "bottom": int(occ[3].sum()),
+        "central": int(outer[1].sum() + outer[2].sum()),
+        "top": int(occ[0].sum()),
+    }
+
+
 def occupied_blocks(occupancy_layer: np.ndarray) -> frozenset[str]:
     """Names of the occupied blocks of one ``(3, 3)`` layer, e.g. ``{"L_R", "C_C"}``."""
     layer = np.asarray(occupancy_layer, dtype=bool)
