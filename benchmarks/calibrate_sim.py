@@ -79,6 +79,34 @@ CANDIDATES: dict[str, dict[str, dict[str, object]]] = {
                                                          "trusses_per_plant": (2, 3)}},
     "spread0.1-0.5_trusses2-3": {"cultivar": {"peduncle_spread": (0.10, 0.50),
                                               "trusses_per_plant": (2, 3)}},
+    # round 5 (version 2, from "current" = spread-narrow_trusses2-3; stage rates now count
+    # only the attempts that reached the stage, obstacle means every layer of every
+    # attempt): the small obstacles the paper names for murano's central failures ("many
+    # small flowers or berries growing on the same stem with the target", sec. 3.3.3),
+    # more leaves, more branch nodes, longer peduncles
+    "flowers1-3": {"cultivar": {"flowers_per_truss": (1, 3)}},
+    "flowers2-4": {"cultivar": {"flowers_per_truss": (2, 4)}},
+    "unripe12-26": {"cultivar": {"unripe_diameter": (0.012, 0.026)}},
+    "leaves4-8": {"cultivar": {"leaves_per_plant": (4, 8)}},
+    "nodes2-3": {"cultivar": {"nodes_per_truss": (2, 3)}},
+    "peduncle30-60": {"cultivar": {"peduncle_length": (0.030, 0.060)}},
+    # round 6 (round 5: a second branch node stacks berries above the target and halves
+    # the top stage): every berry of a truss from one node, and siblings of more equal
+    # peduncle length (side by side rather than stacked)
+    "nodes1": {"cultivar": {"nodes_per_truss": (1, 1)}},
+    "peduncle25-40": {"cultivar": {"peduncle_length": (0.025, 0.040)}},
+    "nodes1_peduncle25-40": {"cultivar": {"nodes_per_truss": (1, 1),
+                                          "peduncle_length": (0.025, 0.040)}},
+    "nodes1_trusses1-2": {"cultivar": {"nodes_per_truss": (1, 1),
+                                       "trusses_per_plant": (1, 2)}},
+    # round 7 (round 6: siblings of more equal length bring the top stage into its
+    # tolerance, but the central stage stays too easy): more siblings side by side
+    "peduncle25-40_berries5-8": {"cultivar": {"peduncle_length": (0.025, 0.040),
+                                              "berries_per_truss": (5, 8)}},
+    "peduncle25-40_spread0.1-0.5": {"cultivar": {"peduncle_length": (0.025, 0.040),
+                                                 "peduncle_spread": (0.10, 0.50)}},
+    "peduncle25-40_trusses3-4": {"cultivar": {"peduncle_length": (0.025, 0.040),
+                                              "trusses_per_plant": (3, 4)}},
 }
 
 

@@ -39,10 +39,11 @@ def test_aggregate_follows_the_papers_counting() -> None:
     ]
     f = aggregate(attempts)
     assert (f["attempts"], f["successes"], f["success_rate"]) == (4, 2, 0.5)
-    # a stage counts only the attempts with obstacles in it
+    # a stage counts only the attempts with obstacles in it that reached it: the central
+    # failure (top obstacles 2) has no top result and is not a top failure
     assert f["stages"]["bottom"] == {"attempts": 2, "successes": 2, "success_rate": 1.0}
     assert f["stages"]["central"] == {"attempts": 2, "successes": 1, "success_rate": 0.5}
-    assert f["stages"]["top"] == {"attempts": 3, "successes": 1, "success_rate": 1 / 3}
+    assert f["stages"]["top"] == {"attempts": 2, "successes": 1, "success_rate": 0.5}
     assert f["mean_obstacles"]["success"] == {"bottom": 1.0, "central": 0.0, "top": 0.5,
                                               "whole": 1.5}
     assert f["mean_obstacles"]["failure"] == {"bottom": 0.5, "central": 2.0, "top": 3.0,
@@ -55,7 +56,7 @@ def test_aggregate_follows_the_papers_counting() -> None:
     assert "simulation results" in text and "45.6 %" in text and "22.2 %" in text
     assert ("| whole-process success | 50.0 % (2/4; 15.0-85.0 %) | 45.6 % "
             "| 50.0 % (2/4; 15.0-85.0 %) | 22.2 % |") in text
-    assert "| top success (attempts with obstacles there) | 33.3 % (1/3; 6.1-79.2 %) |" in text
+    assert "| top success (attempts with obstacles there) | 50.0 % (1/2; 9.5-90.5 %) |" in text
 
 
 def test_results_json_keeps_the_scored_fields_only() -> None:

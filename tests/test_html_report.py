@@ -156,9 +156,9 @@ def test_page_escapes_has_no_address_and_shows_placeholders(db):
     assert "id='table1'" in text and "id='table2'" in text and "id='chart'" in text
     assert "failure in central layers: <b>obstacle_captured</b> [paper central.3]" in text
     assert "failure before manipulation: <b>localisation</b> [paper before.2]" in text
-    # the rates table carries the intervals: bottom, attempts 1, 2 and 4 (4 has no bottom
-    # stage record: it failed there)
-    assert "<td>2 / 3</td><td>66.7 %</td><td>20.8-93.9 %</td>" in text
+    # the rates table carries the intervals: bottom, attempts 1 and 2 (4 has no bottom
+    # stage record: it did not reach the stage, so it has no result there)
+    assert "<td>2 / 2</td><td>100.0 %</td><td>34.2-100.0 %</td>" in text
     assert "4 finished attempts in 1 run (1 interrupted: not counted)" in text
     assert text.isascii()
 

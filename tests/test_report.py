@@ -110,22 +110,24 @@ def test_report_numbers_match_the_fixture(db):
     assert (rep["interrupted"], rep["in_progress"], rep["runs"]) == (1, 1, 2)
     rates = rep["success_rates"]
     assert {k: (v["successes"], v["attempts"]) for k, v in rates.items()} == {
-        "bottom": (3, 5),  # A1 A2 A9 of A1 A2 A3 A8 A9
+        # a stage counts the attempts with obstacles there that reached it: A3 and A8
+        # failed before manipulation and have no stage result
+        "bottom": (3, 3),  # A1 A2 A9
         "central": (2, 3),  # A1 A5 of A1 A2 A5
-        "top": (1, 3),  # A1 of A1 A3 A5
+        "top": (1, 2),  # A1 of A1 A5
         "whole": (2, 7),
     }
-    assert rates["bottom"]["rate"] == pytest.approx(3 / 5)
+    assert rates["bottom"]["rate"] == pytest.approx(1.0)
     assert rates["whole"]["rate"] == pytest.approx(2 / 7)
     # each rate with its 95 % Wilson interval (tests/test_stats.py checks the numbers)
-    assert (rates["bottom"]["lo"], rates["bottom"]["hi"]) == pytest.approx((0.230724, 0.882379),
-                                                                           abs=1e-6)
+    assert (rates["central"]["lo"], rates["central"]["hi"]) == pytest.approx(
+        (0.207660, 0.938508), abs=1e-6)
     assert (rates["whole"]["lo"], rates["whole"]["hi"]) == pytest.approx((0.082219, 0.641066),
                                                                           abs=1e-6)
     m = rep["mean_obstacles"]
-    assert m["bottom"] == {"failure": pytest.approx(2.0), "success": pytest.approx(5 / 3)}
+    assert m["bottom"] == {"failure": None, "success": pytest.approx(5 / 3)}
     assert m["central"] == {"failure": pytest.approx(3.0), "success": pytest.approx(1.5)}
-    assert m["top"] == {"failure": pytest.approx(2.5), "success": pytest.approx(1.0)}
+    assert m["top"] == {"failure": pytest.approx(3.0), "success": pytest.approx(1.0)}
     assert m["whole"] == {"failure": pytest.approx(16 / 5), "success": pytest.approx(2.5)}
     t = rep["mean_manipulation_time_s"]
     assert t == {"failure": pytest.approx(18 / 5), "success": pytest.approx(5.5)}
@@ -157,9 +159,9 @@ def test_report_numbers_match_the_fixture(db):
 def test_report_text_lays_out_the_three_tables(db):
     text = format_report(compute(load(db)))
     assert "7 finished attempts in 2 runs (1 interrupted, 1 in progress: not counted)" in text
-    assert "  bottom layer             3         5    60.0 %     23.1-88.2 %" in text
+    assert "  bottom layer             3         3   100.0 %    43.9-100.0 %" in text
     assert "  whole process            2         7    28.6 %      8.2-64.1 %" in text
-    assert "  obstacles, bottom layer               2.0            1.7" in text
+    assert "  obstacles, bottom layer                 -            1.7" in text
     assert "  obstacles, central layers             3.0            1.5" in text
     assert "  manipulation time, s                  3.6            5.5" in text
     assert "  central layers (1 failure)" in text

@@ -101,9 +101,9 @@ def test_simulated_figures_count_the_attempts_with_obstacles() -> None:
     assert sim["success_whole"] == m(20.0, 5, 1)  # the attempt without obstacles left out
     assert sim["success_bottom"] == m(80.0, 5, 4)
     assert sim["success_central"] == m(50.0, 2, 1)
-    # a stage never reached (central failed first) counts as failed, as in aggregate
-    assert sim["success_top"] == m(pytest.approx(100 / 3), 3, 1)
-    assert sim["obstacles_top_failure"] == m(1.5, 2)
+    # a stage never reached (central failed first) has no result there, as in aggregate
+    assert sim["success_top"] == m(50.0, 2, 1)
+    assert sim["obstacles_top_failure"] == m(2.0, 1)
     assert sim["obstacles_whole_failure"] == m(3.75, 4)
     assert sim["obstacles_whole_success"] == m(6.0, 1)
     assert sim["obstacles_bottom_failure"] == m(4.0, 1)
@@ -124,8 +124,7 @@ def test_validation_rows_tolerances_and_intervals() -> None:
     assert whole.interval == pytest.approx(pct(1, 5), abs=1e-12)
     assert (whole.tolerance, whole.holds, whole.field_in_interval) == (6.0, True, None)
     top = rows[("murano", "none", "success_top")]
-    assert (top.sim, top.k, top.n, top.tolerance, top.holds) == (
-        pytest.approx(100 / 3), 1, 3, 10.0, True)
+    assert (top.sim, top.k, top.n, top.tolerance, top.holds) == (50.0, 1, 2, 10.0, True)
     obs = rows[("murano", "none", "obstacles_whole_failure")]
     assert (obs.field, obs.sim, obs.k, obs.n, obs.interval) == (4.8, 3.75, None, 4, None)
     assert (obs.tolerance, obs.holds) == (1.5, True)

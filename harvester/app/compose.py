@@ -57,7 +57,7 @@ def summarise(results: list[AttemptSummary]) -> dict[str, Any]:
     ok = sum(r.success for r in results)
     stages = {}
     for stage in SEPARATION_STAGES:
-        with_obstacles = [r for r in results if r.obstacles.get(stage, 0) > 0]
+        with_obstacles = [r for r in results if r.obstacles.get(stage, 0) > 0 and stage in r.stages]
         stages[stage] = {
             "attempts": len(with_obstacles),
             "successes": sum(r.stages.get(stage) is Outcome.SUCCESS for r in with_obstacles),

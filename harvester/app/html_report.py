@@ -329,7 +329,8 @@ def page(title: str, summary: Sequence[str], columns: Sequence[Column], chart: b
         "<a href='#attempts'>Attempts</a></nav></header><main>",
         f"<div class='overview{' wide' if len(columns) > 1 else ''}'>",
         "<section id='rates'><h2>Success rates (Fig. 12)</h2><p>A stage counts the attempts "
-        "with obstacles in it; the whole process counts every finished attempt. Error bars "
+        "with obstacles in it that reached it; the whole process counts every finished "
+        "attempt. Error bars "
         "and intervals: 95 % Wilson score intervals; n: the attempts a bar stands on.</p>"
         f"<figure class='chart'><img id='chart' src='{data_uri(chart, 'image/png')}' "
         "alt='success rates per stage with 95 % intervals'></figure>",

@@ -4,7 +4,7 @@ From the attempts in the database (DESIGN.md sec. 6), the figures of Xiong, Ge a
 (2020), sec. 3.3.2:
 
 * Fig. 12, success rates per stage and for the whole process. A stage's rate counts only
-  the attempts with obstacles in that stage (occupied blocks, as
+  the attempts with obstacles in that stage that reached it (occupied blocks, as
   :func:`states.separate.obstacles` counts them: layer 4; the outer blocks of layers 3
   and 2; layer 1), and an attempt succeeded in the stage when the stage's record says so:
   the same rule as the ``harvester run`` summary (:func:`harvester.app.summarise`). The
@@ -89,12 +89,10 @@ def compute(records: Iterable[AttemptRecord]) -> dict[str, Any]:
     rates: dict[str, dict[str, Any]] = {}
     table1: dict[str, dict[str, float | None]] = {}
     for stage in STAGES:
-        with_obstacles = [r for r in finished if obstacles[r.id][stage] > 0]
-        ok = [
-            r
-            for r in with_obstacles
-            if stage in r.stages and r.stages[stage].outcome is Outcome.SUCCESS
-        ]
+        # attempts with obstacles in the stage that reached it (an attempt that failed
+        # earlier has no result here: the paper's "independent stage", sec. 3.3.2)
+        with_obstacles = [r for r in finished if obstacles[r.id][stage] > 0 and stage in r.stages]
+        ok = [r for r in with_obstacles if r.stages[stage].outcome is Outcome.SUCCESS]
         ok_ids = {r.id for r in ok}
         rates[stage] = _rate(len(ok), len(with_obstacles))
         table1[stage] = {
@@ -185,7 +183,8 @@ def format_report(rep: dict[str, Any], title: str = "harvest report") -> str:
         + (f" ({', '.join(extra)}: not counted)" if extra else "")
     )
     out.append("")
-    out.append("Success rates (Fig. 12; a stage counts the attempts with obstacles in it)")
+    out.append("Success rates (Fig. 12; a stage counts the attempts with obstacles in it "
+               "that reached it)")
     out.append(
         f"  {'stage':<16s} {'successes':>9s} {'attempts':>9s} {'rate':>9s} {'95 % interval':>15s}"
     )

@@ -8,7 +8,8 @@ non-target berries the gripper damaged (:class:`sim_drivers.params.DamageModel`:
 of 2 N or more held for 20 ms).
 
 Rates follow the paper (sec. 3.3.2): a stage's success rate counts only the attempts with
-obstacles in that stage; the whole-process rate counts every attempt. These are simulation
+obstacles in that stage that reached it; the whole-process rate counts every attempt; the
+obstacles of every layer come from the detection, reached or not. These are simulation
 results; the paper's (:data:`~harvester.app.evaluation.field.PAPER_FIGURES`) are field
 results.
 """
@@ -43,8 +44,8 @@ class AttemptResult:
     success: bool
     failure_reason: str | None
     failure_stage: str | None
-    obstacles: dict[str, int]  # per stage
-    stage_success: dict[str, bool]  # per stage, where it has an outcome
+    obstacles: dict[str, int]  # per stage, from the detection (reached or not)
+    stage_success: dict[str, bool]  # per stage the attempt reached: its outcome
     manipulation_time_s: float
     damaged: int  # non-target berries hit harder than the damage threshold
     # For the evaluation's page (harvester.app.html_report), not scored and not saved in
@@ -92,6 +93,7 @@ def _run_logged(job: SceneJob, log_dir: str | None) -> list[AttemptResult]:
 def _run_scene(job: SceneJob) -> list[AttemptResult]:
     """One harvest (in a worker process); its attempts, scored."""
     from harvester.app.compose import run_harvest
+    from harvester.app.report import stage_obstacles
     from harvester.records import AttemptStore, Outcome
 
     config = job.config
@@ -131,7 +133,7 @@ def _run_scene(job: SceneJob) -> list[AttemptResult]:
             success=rec.outcome is Outcome.SUCCESS,
             failure_reason=rec.failure_reason,
             failure_stage=rec.failure_stage,
-            obstacles={s: rec.stages[s].obstacles if s in rec.stages else 0 for s in STAGES},
+            obstacles=stage_obstacles(rec),
             stage_success={s: rec.stages[s].outcome is Outcome.SUCCESS
                            for s in STAGES if s in rec.stages},
             manipulation_time_s=float(rec.manipulation_time_s or 0.0),
@@ -195,6 +197,14 @@ def run_evaluation(
     return out
 
 
+def stage_attempts(attempts: Sequence[AttemptResult], stage: str) -> list[AttemptResult]:
+    """The attempts that a stage's success rate counts: those with obstacles in its layers
+    that reached it (paper sec. 3.3.2: "in each independent stage, we only considered the
+    results with obstacles in the corresponding layers"; an attempt that failed earlier has
+    no result in a later stage)."""
+    return [a for a in attempts if a.obstacles[stage] > 0 and stage in a.stage_success]
+
+
 def _mean(values: list[float]) -> float | None:
     return float(np.mean(values)) if values else None
 
@@ -208,8 +218,8 @@ def aggregate(attempts: list[AttemptResult]) -> dict[str, Any]:
     bad = [a for a in attempts if not a.success]
     stages = {}
     for s in STAGES:
-        with_obs = [a for a in attempts if a.obstacles[s] > 0]
-        wins = sum(a.stage_success.get(s, False) for a in with_obs)
+        with_obs = stage_attempts(attempts, s)
+        wins = sum(a.stage_success[s] for a in with_obs)
         stages[s] = {"attempts": len(with_obs), "successes": wins,
                      "success_rate": wins / len(with_obs) if with_obs else None}
     reasons: dict[str, dict[str, int]] = {}

@@ -3,7 +3,8 @@
 Pure functions of the scored attempts, ``{(cultivar, policy): [AttemptResult, ...]}``.
 The paper used only targets with obstacles (sec. 3.3.2), so here the whole-process rate
 and the Table 1 means count only the attempts with at least one obstacle in total; a
-stage's rate counts the attempts with obstacles in that stage (as
+stage's rate counts the attempts with obstacles in that stage that reached it
+(:func:`~harvester.app.evaluation.harvest.stage_attempts`, as
 :func:`~harvester.app.evaluation.harvest.aggregate` does), and a stage's Table 1 means
 the same attempts, split by that stage's outcome. Every figure is in the paper's unit:
 rates in percent, obstacles as counts, times in seconds.
@@ -31,7 +32,7 @@ from harvester.app.evaluation.field import (
     is_rate,
     tolerance,
 )
-from harvester.app.evaluation.harvest import STAGES, AttemptResult
+from harvester.app.evaluation.harvest import STAGES, AttemptResult, stage_attempts
 from harvester.app.stats import wilson
 
 #: Seeds below this one are the calibration's; a validation uses fresh ones.
@@ -126,8 +127,8 @@ def sim_figures(attempts: Sequence[AttemptResult]) -> dict[str, Measured]:
     for one setting."""
     out: dict[str, Measured] = {}
     for s in STAGES:
-        there = [(a.stage_success.get(s, False), float(a.obstacles[s]))
-                 for a in attempts if a.obstacles[s] > 0]
+        there = [(a.stage_success[s], float(a.obstacles[s]))
+                 for a in stage_attempts(attempts, s)]
         out[f"success_{s}"] = _rate(sum(ok for ok, _ in there), len(there))
         out.update(_split(f"obstacles_{s}", there))
     tested = with_obstacles(attempts)
@@ -247,7 +248,7 @@ def format_validation(report: ValidationReport) -> str:
         "The paper used only targets with obstacles: the whole-process rate and the "
         "Table 1 means count only the attempts with at least one obstacle "
         f"({counted}); a stage's rate and means count the attempts with obstacles in "
-        "that stage. Tolerances are calibration targets "
+        "that stage that reached it. Tolerances are calibration targets "
         f"({'/'.join(CALIBRATION_SETTING)}); 'field in interval' checks the "
         "predictions (policy paper).",
         "",
