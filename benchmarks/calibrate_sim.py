@@ -42,8 +42,8 @@ from harvester.app.evaluation.validation import CALIBRATION_SEEDS_BELOW, sim_fig
 from harvester.config import Config
 from sim_drivers.params import MURANO, CultivarProfile, SimParams
 
-#: Candidates: name -> changes to the murano profile ("cultivar") and to the gripper
-#: ("gripper"), each inside its plausible range (docs/simulator.md).
+#: Candidates: name -> changes to the murano profile ("cultivar"), the gripper ("gripper")
+#: and the physics ("physics"), each inside its plausible range (docs/simulator.md).
 CANDIDATES: dict[str, dict[str, dict[str, object]]] = {
     "current": {},
     "berries3-5": {"cultivar": {"berries_per_truss": (3, 5)}},
@@ -107,6 +107,15 @@ CANDIDATES: dict[str, dict[str, dict[str, object]]] = {
                                                  "peduncle_spread": (0.10, 0.50)}},
     "peduncle25-40_trusses3-4": {"cultivar": {"peduncle_length": (0.025, 0.040),
                                               "trusses_per_plant": (3, 4)}},
+    # round 8: the two-link chains' compliance corrected to the continuous rod's (audit
+    # finding 7: a tip load bends two hinges of E I / (L / 2) 15/8 times as far as the
+    # rod, three stem links 14/9 times): the same as moduli 15/8 and 14/9 times as high,
+    # both inside their ranges (20-200 and 50-500 MPa)
+    "rod-stiffness": {"physics": {"peduncle_modulus": 60e6 * 15 / 8,
+                                  "stem_modulus": 200e6 * 14 / 9}},
+    "rod-stiffness_peduncle25-40": {"cultivar": {"peduncle_length": (0.025, 0.040)},
+                                    "physics": {"peduncle_modulus": 60e6 * 15 / 8,
+                                                "stem_modulus": 200e6 * 14 / 9}},
 }
 
 
@@ -119,7 +128,8 @@ def sim_params(name: str) -> SimParams:
     """The simulator parameters of candidate ``name``."""
     base = SimParams()
     return dataclasses.replace(
-        base, gripper=dataclasses.replace(base.gripper, **CANDIDATES[name].get("gripper", {})))
+        base, gripper=dataclasses.replace(base.gripper, **CANDIDATES[name].get("gripper", {})),
+        physics=dataclasses.replace(base.physics, **CANDIDATES[name].get("physics", {})))
 
 
 def _use(name: str) -> None:
