@@ -424,6 +424,78 @@ class LoggingConfig:
     )
 
 
+def _is_loopback_endpoint(endpoint: str) -> bool:
+    """True for a Zenoh endpoint ``proto/host:port`` whose host is a loopback address
+    (127.0.0.0/8, ``[::1]``, ``localhost``)."""
+    import ipaddress
+
+    _, _, address = endpoint.partition("/")
+    host = address.rpartition(":")[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+@dataclass(frozen=True)
+class RosConfig:
+    """The ROS 2 bridge over Zenoh (``--ros``) and the MCAP recorder (``--record``); see
+    ``harvester/app/ros/``. Key expressions and types are those of rmw_zenoh (ROS 2 Jazzy)."""
+
+    listen: str = _field(
+        "tcp/127.0.0.1:7448",
+        "Zenoh endpoint the bridge listens on (a zenoh router or rmw_zenoh peer connects "
+        "here); loopback unless allow_remote",
+    )
+    connect: tuple[str, ...] = _field(
+        (), "Zenoh endpoints the bridge connects to (e.g. a local rmw_zenohd router, "
+        "tcp/127.0.0.1:7447); none by default"
+    )
+    allow_remote: bool = _field(
+        False, "allow a listen endpoint that is not a loopback address (a network listener)"
+    )
+    domain_id: int = _field(0, "ROS domain id (the first chunk of every key)", ge=0, le=232)
+    namespace: str = _field(
+        "", "ROS namespace of the topics and prefix of the frame ids (empty: none)"
+    )
+    joint_state_rate_hz: float = _field(
+        50.0, "JointState and tool TF publication rate (decimated from the control rate)",
+        unit="Hz", gt=0, le=10000,
+    )
+    diagnostics_rate_hz: float = _field(
+        1.0, "DiagnosticArray rate (and at every state entry)", unit="Hz", gt=0, le=100
+    )
+    queue_size: int = _field(
+        256, "messages waiting for the publisher thread at most (more are dropped)", ge=1,
+        le=100000,
+    )
+    control_token_file: str = _field(
+        "",
+        "file holding the secret a control query must carry (mode 0600, written at start); "
+        "empty: ros-control.token beside the control socket",
+    )
+    record_images: bool = _field(True, "the recorder writes the camera images and CameraInfo")
+    record_cloud_points: int = _field(
+        60000, "points at most in each target's recorded point cloud", ge=1
+    )
+
+    def _cross_check(self) -> Iterator[tuple[str, str]]:
+        if self.namespace and not all(
+            part.isidentifier() for part in self.namespace.strip("/").split("/")
+        ):
+            yield "namespace", f"must be ROS name tokens separated by '/' (got {self.namespace!r})"
+        for key, endpoints in (("listen", (self.listen,)), ("connect", self.connect)):
+            for ep in endpoints:
+                proto, _, addr = ep.partition("/")
+                if proto not in ("tcp", "udp", "tls", "quic") or ":" not in addr:
+                    yield key, f"expected an endpoint like tcp/127.0.0.1:7448 (got {ep!r})"
+        if not self.allow_remote and not _is_loopback_endpoint(self.listen):
+            yield "listen", (f"{self.listen!r} is not a loopback address; set "
+                             "ros.allow_remote = true to listen on a network")
+
+
 @dataclass(frozen=True)
 class Config:
     """The whole effective configuration."""
@@ -440,6 +512,7 @@ class Config:
     backend: BackendConfig = field(default_factory=BackendConfig)
     serial: SerialConfig = field(default_factory=SerialConfig)
     logging: LoggingConfig = field(default_factory=LoggingConfig)
+    ros: RosConfig = field(default_factory=RosConfig)
 
 
 # --------------------------------------------------------------------------------------

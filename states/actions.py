@@ -56,9 +56,11 @@ class StopRequested(Exception):
 
 def stoppable(ctx: Context, monitor: Monitor | None) -> Monitor:
     """``monitor`` with a stop-request check first: a requested stop brakes the motion
-    (unless the stop itself is being carried out)."""
+    (unless the stop itself is being carried out). ``ctx.on_cycle`` sees every cycle."""
 
     def check(info: CycleInfo) -> str | None:
+        if ctx.on_cycle is not None:
+            ctx.on_cycle(ctx, info)
         if ctx.stop_requested.is_set() and not ctx.stopping:
             return STOP_REASON
         return None if monitor is None else monitor(info)

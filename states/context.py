@@ -11,7 +11,7 @@ import numpy as np
 
 from harvester.config import Config
 from harvester.hardware import Devices, RGBDFrame
-from harvester.motion.executor import TrajectoryExecutor
+from harvester.motion.executor import CycleInfo, TrajectoryExecutor
 from harvester.motion.scara import ScaraKinematics
 from harvester.motion.trajectory import TrajectoryPlanner
 from harvester.perception.detector import Detector
@@ -86,6 +86,12 @@ class Context:
     #: go, the daemon holds there while paused. It may raise ``StageAbort`` or
     #: ``StopRequested`` (``states.actions``); the motion then does not start.
     before_motion: Callable[[Context, np.ndarray], None] | None = None
+    #: Called every control cycle of every motion, before the stop check, with the
+    #: context and the executor's :class:`~harvester.motion.executor.CycleInfo` (the
+    #: measured joint state, the setpoint): the ROS bridge and the recorder sample the
+    #: joints here. It must be quick and must not raise (an exception brakes the motion
+    #: as a broken monitor does).
+    on_cycle: Callable[[Context, CycleInfo], None] | None = None
 
     @classmethod
     def create(

@@ -121,13 +121,16 @@ def run_harvest(
     before_motion: Callable[[Context, np.ndarray], None] | None = None,
     on_start: Callable[[Context], None] | None = None,
     on_finish: Callable[[Context, str], None] | None = None,
+    on_cycle: Callable[[Context, Any], None] | None = None,
 ) -> dict[str, Any]:
     """Harvest one plant section; the summary.
 
     The daemon and the debug mode hook in here: ``store`` is an open attempt database to
     use (and leave open) instead of opening ``db``; ``stop`` becomes the context's stop
     request; ``before_motion`` its motion hook; ``on_start(ctx)`` runs before the machine
-    and ``on_finish(ctx, final_state)`` after it, both with the devices still open."""
+    and ``on_finish(ctx, final_state)`` after it, both with the devices still open;
+    ``on_cycle(ctx, cycle_info)`` runs every control cycle of every motion (the context's
+    ``on_cycle``: quick, and never raising)."""
     name = backend or config.backend.name
     log = get_logger("harvester.run")
     devices = load_backend(name)(config, **(options or {}))
@@ -143,6 +146,7 @@ def run_harvest(
             if stop is not None:
                 ctx.stop_requested = stop
             ctx.before_motion = before_motion
+            ctx.on_cycle = on_cycle
             if on_start is not None:
                 on_start(ctx)
             machine = HarvestMachine(ctx, on_enter)

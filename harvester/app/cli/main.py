@@ -34,9 +34,10 @@ def _command_modules() -> list:
         sim,
     )
     from harvester.app.daemon import service
+    from harvester.app.ros import recorder
 
     return [config_cmd, plan, run, sim, evaluate, diagram, service, debug, report, plot,
-            calibrate, detector]
+            calibrate, detector, recorder]
 
 
 def build_parser() -> argparse.ArgumentParser:

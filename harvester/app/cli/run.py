@@ -50,19 +50,47 @@ def _run(args: argparse.Namespace, config: Config) -> int:
         AttemptStore(args.db) as store,  # a database that is not ours: before any device
         Progress(None, "harvest", "attempts") as bar,
     ):
-        summary = run_harvest(
-            config,
-            backend=args.backend,
-            policy=args.policy,
-            store=store,
-            options=options,
-            on_enter=progress,
-        )
+        from harvester.app.ros.session import RunControl, build_tap, token_path
+
+        control = RunControl() if args.ros else None
+        tap = build_tap(args, config, handler=control and control.command,
+                        token=token_path(config) if args.ros else None,
+                        paused=control and control.paused)
+        try:
+            summary = run_harvest(
+                config,
+                backend=args.backend,
+                policy=args.policy,
+                store=store,
+                options=options,
+                stop=None if control is None else control.stop,
+                **run_hooks(progress, tap, control),
+            )
+        finally:
+            if tap is not None:
+                tap.close()
     if args.json:
         print(json.dumps(summary, sort_keys=True))
     else:
         print(format_summary(summary))
     return 0 if summary["final_state"] == "done" else 1
+
+
+def run_hooks(progress, tap, control) -> dict:
+    """``run_harvest``'s hooks: the tap's first (it sees each state as it is entered), then
+    the progress bar, then the control's hold (a pause waits there)."""
+    from harvester.app.ros.session import chain
+
+    t = tap.hooks() if tap is not None else {}
+    return {
+        "on_enter": chain(t.get("on_enter"), progress,
+                          None if control is None else control.on_enter),
+        "before_motion": chain(t.get("before_motion"),
+                               None if control is None else control.before_motion),
+        "on_start": t.get("on_start"),
+        "on_finish": t.get("on_finish"),
+        "on_cycle": t.get("on_cycle"),
+    }
 
 
 def add_subcommands(sub: argparse._SubParsersAction) -> None:
@@ -83,6 +111,9 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
         "(overrides serial.arm_port)",
     )
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    from harvester.app.ros.session import add_options
+
+    add_options(p)
     p.add_argument("--verbose", action="store_true",
                    help="a line per state entry on stderr (also at log level debug)")
     p.set_defaults(func=_run)
