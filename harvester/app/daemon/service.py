@@ -114,6 +114,7 @@ class Daemon:
         start_paused: bool = False,
         notifier: Notifier | None = None,
         log_stream: IO[str] | None = None,
+        tap: Any = None,
     ) -> None:
         self.config = config
         self.platform = platform
@@ -125,6 +126,9 @@ class Daemon:
         self.notifier = notifier or Notifier()
         self.log_stream = log_stream or sys.stdout
         self.log = get_logger("harvester.app.daemon.service")
+        #: The ROS tap (``--ros``, ``--record``; :mod:`harvester.app.ros.tap`): its hooks
+        #: run before the daemon's own in every section.
+        self.tap = tap
 
         self.stop = threading.Event()  # the stop request, shared with every run's context
         self._running = threading.Event()  # cleared while paused
@@ -280,11 +284,8 @@ class Daemon:
             policy=self.policy,
             store=store,
             options=dict(section.options),
-            on_enter=self._on_enter,
             stop=self.stop,
-            before_motion=self._before_motion,
-            on_start=self._on_start,
-            on_finish=self._on_finish,
+            **self._hooks(),
         )
         # A section's devices (the simulator's physics and camera scene, say) hang in
         # reference cycles; collect them now rather than when the allocation counters say
@@ -309,6 +310,20 @@ class Daemon:
         return summary
 
     # ------------------------------------------------------------------ hooks
+
+    def _hooks(self) -> dict[str, Any]:
+        """``run_harvest``'s hooks: the tap's (when there is one) first, then ours; the
+        tap's ``on_start`` after the homing, its ``on_finish`` before the park."""
+        from harvester.app.ros.session import chain
+
+        t = self.tap.hooks() if self.tap is not None else {}
+        return {
+            "on_enter": chain(t.get("on_enter"), self._on_enter),
+            "before_motion": chain(t.get("before_motion"), self._before_motion),
+            "on_start": chain(self._on_start, t.get("on_start")),
+            "on_finish": chain(t.get("on_finish"), self._on_finish),
+            "on_cycle": t.get("on_cycle"),
+        }
 
     def _on_start(self, ctx: Any) -> None:
         """Home the arm before any other motion of this process (after a crash, the arm
@@ -551,6 +566,15 @@ class Daemon:
 
     # ------------------------------------------------------------------ control socket
 
+    @property
+    def running(self) -> bool:
+        """False while paused."""
+        return self._running.is_set()
+
+    def command(self, request: dict[str, Any]) -> dict[str, Any]:
+        """One control command (the Unix socket's and the Zenoh queryable's); the answer."""
+        return self._command(request)
+
     def _command(self, request: dict[str, Any]) -> dict[str, Any]:
         cmd = request["cmd"]
         if cmd == "status":
@@ -634,6 +658,9 @@ def add_subcommands(sub: Any) -> None:
     p.add_argument(
         "--start-paused", action="store_true", help="wait for 'resume' before harvesting"
     )
+    from harvester.app.ros.session import add_options
+
+    add_options(p)
     p.set_defaults(func=_daemon_command)
 
     c = sub.add_parser("control", help="send a command to a running daemon")
@@ -670,7 +697,18 @@ def _daemon_command(args: Any, config: Config) -> int:
         control_path=control,
         start_paused=args.start_paused,
     )
-    return daemon.run()
+    from harvester.app.ros.session import build_tap, token_path
+
+    # the Zenoh control queryable serves the socket's commands, under the same rule: the
+    # token file beside the socket, readable by this user only (--no-control: none)
+    daemon.tap = build_tap(args, config, handler=None if args.no_control else daemon.command,
+                           token=token_path(config, control) if args.ros else None,
+                           paused=lambda: not daemon.running)
+    try:
+        return daemon.run()
+    finally:
+        if daemon.tap is not None:
+            daemon.tap.close()
 
 
 def _control_command(args: Any, config: Config) -> int:

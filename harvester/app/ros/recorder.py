@@ -122,10 +122,9 @@ def info(path: str | Path) -> RecordingInfo:
             reader = make_reader(f)
             header = reader.get_header()
             try:
-                summary = reader.get_summary()
-            except Exception:
-                summary = None
-            truncated = False
+                summary, cut = reader.get_summary(), False
+            except Exception:  # no readable footer and summary: cut short
+                summary, cut = None, True
             if summary is not None and summary.statistics is not None:
                 stats = summary.statistics
                 counts = dict(stats.channel_message_counts)
@@ -134,10 +133,12 @@ def info(path: str | Path) -> RecordingInfo:
                 total = stats.message_count
                 if total == 0:
                     start = end = None
+                truncated = False
             else:
                 f.seek(0)
                 counts, channels, schemas, start, end, total, truncated = _scan(
                     NonSeekingReader(f, validate_crcs=True))
+                truncated = truncated or cut
     except DataError:
         raise
     except Exception as exc:  # every way a file can be broken: one line naming it
@@ -182,9 +183,10 @@ def format_info(rec: RecordingInfo) -> str:
             return "-"
         return datetime.fromtimestamp(ns / 1e9, UTC).strftime("%Y-%m-%d %H:%M:%S.%f")[:-3]
 
+    cut = " (truncated: the messages before the cut are counted)" if rec.truncated else ""
     lines = [
         f"{rec.path}: profile {rec.profile or '-'}, {len(rec.channels)} channels, "
-        f"{rec.messages} messages",
+        f"{rec.messages} messages{cut}",
         f"  time span: {when(rec.start_ns)} .. {when(rec.end_ns)} UTC "
         f"({rec.duration_s:.3f} s)",
     ]

@@ -83,8 +83,8 @@ class Tap:
         self._period = 1.0 / ros.joint_state_rate_hz
         self._next_joint = -np.inf
         self._epoch_ns = time.time_ns()
-        self._clock0 = 0.0
         self._clock: Callable[[], float] = time.monotonic
+        self._clock0 = time.monotonic()
         self._last_frame: Any = None
         self._open: Any = None  # the attempt whose end has not been announced yet
         # publisher-thread state
@@ -234,14 +234,18 @@ class Tap:
                 if item is not None:
                     self._handle(item)
                 if time.monotonic() >= self._next_diag:
-                    self._diagnostics(time.time_ns() if item is None else item[1])
+                    self._diagnostics(self._last_stamp() if item is None else item[1])
             except Exception as exc:  # a bad item must not stop the thread
                 self.errors += 1
                 self._log.error("ros_publish_failed", item=item[0] if item else None,
                                 error=repr(exc))
 
     def _last_stamp(self) -> int:
-        return time.time_ns()
+        """Now, on the stamps' time base (the devices' clock, read from this thread)."""
+        try:
+            return self._stamp()
+        except Exception:
+            return time.time_ns()
 
     def _emit(self, topic: m.Topic, build: Callable[[], Any], stamp_ns: int) -> None:
         targets = [o for o in self.outputs if topic in o.topics]
