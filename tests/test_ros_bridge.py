@@ -23,9 +23,9 @@ zenoh = pytest.importorskip("zenoh")
 pytest.importorskip("rosbags")
 pytest.importorskip("mcap")
 
-from rosbags.typesys import Stores, get_typestore
+from rosbags.typesys import Stores, get_typestore  # noqa: E402
 
-from harvester.config import config_from_mapping
+from harvester.config import config_from_mapping  # noqa: E402
 
 STORE = get_typestore(Stores.ROS2_JAZZY)
 WAIT_S = 120.0  # bound on every wait (never asserted: the test fails only on a timeout)

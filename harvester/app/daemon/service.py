@@ -666,6 +666,9 @@ def add_subcommands(sub: Any) -> None:
     c = sub.add_parser("control", help="send a command to a running daemon")
     c.add_argument("action", choices=COMMANDS)
     c.add_argument("--socket", metavar="PATH", help="control socket (default: as the daemon)")
+    c.add_argument("--ros", action="store_true",
+                   help="send it over Zenoh to the daemon's --ros bridge (ros.listen), with "
+                        "the token file beside the socket (or ros.control_token_file)")
     c.set_defaults(func=_control_command)
 
 
@@ -717,6 +720,13 @@ def _control_command(args: Any, config: Config) -> int:
     from harvester.app.daemon.control import default_socket_path, request
 
     path = args.socket or default_socket_path()
+    if args.ros:
+        from harvester.app.ros.bridge import request as ros_request
+        from harvester.app.ros.session import token_path
+
+        answer = ros_request(config.ros, args.action, token_path(config, path))
+        print(json.dumps(answer, sort_keys=True))
+        return 0 if answer.get("ok") else 1
     try:
         answer = request(path, args.action)
     except ControlError as exc:

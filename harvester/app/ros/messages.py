@@ -20,6 +20,7 @@ frame (``z`` forward, ``x`` right, ``y`` down), placed by the calibration
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from collections.abc import Mapping, Sequence
@@ -182,21 +183,37 @@ def quaternion(rotation: np.ndarray) -> tuple[float, float, float, float]:
 def transform_stamped(ns: int, parent: str, child: str, transform: Transform) -> Any:
     """``parent -> child``: the pose of ``child`` in ``parent`` (``transform`` maps
     ``child`` coordinates to ``parent`` coordinates, like ``camera_to_arm``)."""
-    t = [float(v) for v in transform.translation]
-    x, y, z, w = quaternion(transform.rotation)
+    return _stamped(ns, parent, child, *_pose_of(transform.matrix.tobytes()))
+
+
+@functools.lru_cache(maxsize=64)
+def _pose_of(matrix: bytes) -> tuple[tuple[float, float, float], tuple[float, ...]]:
+    """Translation and quaternion of a 4x4 matrix (by its bytes: the calibration's pose
+    is worked out once, not at every joint state)."""
+    mat = np.frombuffer(matrix, dtype=float).reshape(4, 4)
+    t = mat[:3, 3]
+    return (float(t[0]), float(t[1]), float(t[2])), quaternion(mat[:3, :3])
+
+
+def _stamped(ns: int, parent: str, child: str, t: Sequence[float],
+             q: Sequence[float]) -> Any:
     return _T["geometry_msgs/msg/TransformStamped"](
         header=header(ns, parent),
         child_frame_id=child,
         transform=_T["geometry_msgs/msg/Transform"](
             translation=_T["geometry_msgs/msg/Vector3"](x=t[0], y=t[1], z=t[2]),
-            rotation=_T["geometry_msgs/msg/Quaternion"](x=x, y=y, z=z, w=w),
+            rotation=_T["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]),
         ),
     )
 
 
-def tool_transform(tool_point: np.ndarray, position: Sequence[float]) -> Transform:
-    """The tool frame in the arm frame: at the tool point, turned by ``q1 + q2``."""
-    return Transform.about_z(float(position[0]) + float(position[1]), np.asarray(tool_point))
+def tool_pose(tool_point: Sequence[float], position: Sequence[float]
+              ) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
+    """The tool frame in the arm frame: at the tool point, turned about ``z`` by the
+    tool's yaw ``q1 + q2``; translation and quaternion ``(x, y, z, w)``."""
+    half = 0.5 * (float(position[0]) + float(position[1]))
+    t = (float(tool_point[0]), float(tool_point[1]), float(tool_point[2]))
+    return t, (0.0, 0.0, math.sin(half), math.cos(half))
 
 
 def tf_message(
@@ -211,8 +228,8 @@ def tf_message(
     arm = frame("arm", namespace)
     transforms = []
     if tool_point is not None and position is not None:
-        transforms.append(transform_stamped(ns, arm, frame("tool", namespace),
-                                            tool_transform(tool_point, position)))
+        transforms.append(_stamped(ns, arm, frame("tool", namespace),
+                                   *tool_pose(tool_point, position)))
     if camera_to_arm is not None:
         transforms.append(
             transform_stamped(ns, arm, frame("camera_optical", namespace), camera_to_arm)

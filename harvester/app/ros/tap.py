@@ -89,6 +89,7 @@ class Tap:
         self._open: Any = None  # the attempt whose end has not been announced yet
         # publisher-thread state
         self._health = m.Health(backend="?", state=None, attempt=None, fault=None)
+        self._arm_flags: dict[str, Any] = {}
         self._kin: Any = None
         self._camera_to_arm: Any = None
         self._executed: list[np.ndarray] = []
@@ -259,8 +260,7 @@ class Tap:
     def _handle(self, item: tuple[Any, ...]) -> None:
         kind, ns = item[0], item[1]
         if kind == "joint":
-            _, _, q, v, flags = item
-            self._health = replace(self._health, **flags)
+            _, _, q, v, self._arm_flags = item
             self._emit(m.JOINTS, lambda: m.joint_state(ns, q, v), ns)
             tool = None if self._kin is None else self._kin.fk(q)
             if tool is not None:
@@ -318,7 +318,7 @@ class Tap:
         if self._paused is not None:
             with contextlib.suppress(Exception):
                 paused = bool(self._paused())
-        health = replace(self._health, paused=paused, dropped=self.dropped)
+        health = replace(self._health, paused=paused, dropped=self.dropped, **self._arm_flags)
         self._emit(m.DIAGNOSTICS, lambda: m.diagnostics(ns, health, self.ns), ns)
         self._next_diag = time.monotonic() + 1.0 / self.ros.diagnostics_rate_hz
 
