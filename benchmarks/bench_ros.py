@@ -249,6 +249,10 @@ def jitter(endpoint: str, child: Child, rounds: int, seconds: float) -> dict:
                      "p99": float(np.median([np.percentile(p, 99) for p in parts])),
                      "p99_pooled": float(np.percentile(j, 99)),
                      "max": float(j.max()), "cycles": len(j) + len(parts)}
+    for rate in ("50", "250"):  # rounds are interleaved: pair each with its baseline
+        added = [np.percentile(b, 99) - np.percentile(a, 99)
+                 for a, b in zip(runs["none"], runs[rate], strict=True)]
+        out[rate]["added_p99"] = float(np.median(added))
     out["published"] = published
     return out
 
@@ -281,8 +285,9 @@ def report(r: dict) -> None:
         print(f"  {label:40s} {s['p50']:7.3f} {s['p99']:7.3f} {s['p99_pooled']:10.3f} "
               f"{s['max']:7.3f} {s['cycles']:7d}")
     print("  (p99: the median of the rounds' p99s; pooled: over every cycle of every round)")
-    print(f"  p99 added by the bridge: {j['50']['p99'] - j['none']['p99']:+.3f} ms at 50 Hz, "
-          f"{j['250']['p99'] - j['none']['p99']:+.3f} ms at 250 Hz (goal <= {GOAL_ADDED_MS} ms); "
+    print(f"  p99 added by the bridge (median over rounds of bridge p99 - baseline p99 of "
+          f"the same round): {j['50']['added_p99']:+.3f} ms at 50 Hz, "
+          f"{j['250']['added_p99']:+.3f} ms at 250 Hz (goal <= {GOAL_ADDED_MS} ms); "
           f"JointState published {j['published']}")
 
 
@@ -294,6 +299,9 @@ def rows(quick: bool = False) -> list[Row]:
     return [
         Row("ros", "JointState published through the bridge", round(t["tap_rate"]), "msg/s",
             round(t["put_rate"]), "bare Zenoh put", better="higher"),
+        Row("ros", "control loop p99 jitter added by the bridge at 50 Hz (paired rounds)",
+            round(j["50"]["added_p99"], 3), "ms", None, "", f"<= {GOAL_ADDED_MS} ms",
+            better=""),
         Row("ros", f"control loop p99 jitter, bridge at 50 Hz ({RATE_HZ:.0f} Hz loop)",
             round(j["50"]["p99"], 3), "ms", round(j["none"]["p99"], 3), "no bridge", goal),
         Row("ros", f"control loop p99 jitter, bridge at 250 Hz ({RATE_HZ:.0f} Hz loop)",

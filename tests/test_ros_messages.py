@@ -277,3 +277,11 @@ def test_the_token_directory_must_be_private(tmp_path):
     os.chmod(shared, 0o755)
     with pytest.raises(RosError, match="0700"):
         write_token(shared / "ros-control.token")
+
+
+def test_jazzy_and_kilted_share_every_hash():
+    """The bridge targets Jazzy; Kilted's definitions of these types are the same, so its
+    rmw_zenoh nodes match the same keys."""
+    kilted = get_typestore(Stores.ROS2_KILTED)
+    for topic in m.RECORDER_TOPICS:
+        assert kilted.hash_rihs01(topic.type) == m.type_hash(topic.type), topic.type

@@ -192,13 +192,18 @@ class Bridge:
     def open(self) -> Bridge:
         zenoh = import_zenoh()
         ros = self.ros
-        if self.handler is not None and self.token_path is not None:
-            self._token = write_token(self.token_path)
         try:
             self._session = zenoh.open(session_config(ros))
         except Exception as exc:
             raise RosError(f"ros.listen {ros.listen}: cannot open the Zenoh session: "
                            f"{' '.join(str(exc).split())}") from None
+        if self.handler is not None and self.token_path is not None:
+            try:
+                self._token = write_token(self.token_path)
+            except RosError:
+                self._session.close()
+                self._session = None
+                raise
         zid = str(self._session.zid())
         live = self._session.liveliness()
         self._tokens.append(live.declare_token(node_token(ros.domain_id, zid, ros.namespace)))

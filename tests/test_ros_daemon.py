@@ -1,0 +1,99 @@
+"""``harvester daemon --ros --record``: the daemon's tap on fake devices, in process. The
+bridge's control queryable answers with the daemon's own command handler (the socket's),
+and the recording holds the section's attempts, joint states and diagnostics."""
+
+from __future__ import annotations
+
+import io
+import json
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+zenoh = pytest.importorskip("zenoh")
+pytest.importorskip("mcap")
+pytest.importorskip("rosbags")
+
+from fakes.cycle import Sphere, rig  # noqa: E402
+
+from harvester.config import config_from_mapping  # noqa: E402
+
+
+def _port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_daemon_serves_its_commands_over_zenoh_and_records(tmp_path, monkeypatch):
+    import harvester.app.compose as app
+    from harvester.app.daemon.service import Daemon
+    from harvester.app.ros.bridge import Bridge, control_key
+    from harvester.app.ros.recorder import Recorder, info
+    from harvester.app.ros.tap import Tap
+    from sim_drivers.platform import SimulatedPlatform
+
+    def backend(config, **options):
+        return rig([Sphere(np.array([0.0, 0.40, 0.30]), 0.015)], config).devices
+
+    monkeypatch.setattr(app, "load_backend", lambda name: backend)
+    endpoint = f"tcp/127.0.0.1:{_port()}"
+    token_file = tmp_path / "ctl" / "ros-control.token"
+    config = config_from_mapping({
+        "harvest": {"max_attempts": 1}, "logging": {"format": "json"},
+        "ros": {"listen": endpoint, "control_token_file": str(token_file)},
+    })
+    d = Daemon(config, SimulatedPlatform(sections=1), db=tmp_path / "h.db", backend="fake",
+               log_stream=io.StringIO(), start_paused=True)
+    rec = tmp_path / "daemon.mcap"
+    bridge = Bridge(config.ros, d.command, token_file).open()
+    d.tap = Tap([Recorder(rec), bridge], config.ros, paused=lambda: not d.running).start()
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("listen/endpoints", "[]")
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    session = zenoh.open(conf)
+
+    def ask(cmd: str, token: str | None) -> dict:
+        payload = {"cmd": cmd} if token is None else {"cmd": cmd, "token": token}
+        deadline = time.monotonic() + 60
+        while True:  # the session may still be connecting
+            oks = [r.ok for r in session.get(control_key(0), payload=json.dumps(payload),
+                                             timeout=5.0) if r.ok is not None]
+            if oks or time.monotonic() > deadline:
+                break
+        assert len(oks) == 1
+        return json.loads(oks[0].payload.to_bytes())
+
+    code: list[int] = []
+    t = threading.Thread(target=lambda: code.append(d.run()))
+    t.start()
+    try:
+        token = token_file.read_text().strip()
+        assert ask("resume", None)["ok"] is False  # no token: refused
+        assert d.status()["paused"] is True
+        status = ask("status", token)
+        assert status["ok"] and status["paused"] is True and "phase" in status
+        assert ask("reset", token) == {"ok": False,
+                                       "error": "nothing to reset: the daemon is not in fault"}
+        assert ask("resume", token)["paused"] is False
+        t.join(120)
+        assert not t.is_alive() and code == [0]
+    finally:
+        d.request_stop("test")
+        t.join(30)
+        session.close()
+        d.tap.close()
+
+    summary = info(rec)
+    counts = {c.topic: c.messages for c in summary.channels}
+    assert counts["/attempts"] == 1
+    assert counts["/joint_states"] > 10 and counts["/diagnostics"] >= 2
+    assert counts["/roi_markers"] == 1 and counts["/path/planned"] >= 3
+    assert not token_file.exists()  # the bridge removes its secret when it stops
