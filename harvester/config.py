@@ -468,8 +468,8 @@ class RosConfig:
         1.0, "DiagnosticArray rate (and at every state entry)", unit="Hz", gt=0, le=100
     )
     queue_size: int = _field(
-        256, "messages waiting for the publisher thread at most (more are dropped)", ge=1,
-        le=100000,
+        256, "joint states waiting for the publisher thread at most (more are dropped and "
+        "counted; events never are)", ge=1, le=100000,
     )
     control_token_file: str = _field(
         "",

@@ -46,8 +46,9 @@ def test_daemon_serves_its_commands_over_zenoh_and_records(tmp_path, monkeypatch
         "harvest": {"max_attempts": 1}, "logging": {"format": "json"},
         "ros": {"listen": endpoint, "control_token_file": str(token_file)},
     })
+    logs = io.StringIO()
     d = Daemon(config, SimulatedPlatform(sections=1), db=tmp_path / "h.db", backend="fake",
-               log_stream=io.StringIO(), start_paused=True)
+               log_stream=logs, start_paused=True)
     rec = tmp_path / "daemon.mcap"
     bridge = Bridge(config.ros, d.command, token_file).open()
     d.tap = Tap([Recorder(rec), bridge], config.ros, paused=lambda: not d.running).start()
@@ -93,7 +94,7 @@ def test_daemon_serves_its_commands_over_zenoh_and_records(tmp_path, monkeypatch
 
     summary = info(rec)
     counts = {c.topic: c.messages for c in summary.channels}
-    assert counts["/attempts"] == 1
+    assert counts.get("/attempts") == 1, (counts, logs.getvalue()[-3000:])
     assert counts["/joint_states"] > 10 and counts["/diagnostics"] >= 2
     assert counts["/roi_markers"] == 1 and counts["/path/planned"] >= 3
     assert not token_file.exists()  # the bridge removes its secret when it stops

@@ -4,11 +4,11 @@ the control thread, to the bridge and the recorder.
 :class:`Tap` gives :func:`harvester.app.compose.run_harvest` its ``on_start``,
 ``on_enter``, ``before_motion``, ``on_cycle`` and ``on_finish`` hooks (:meth:`Tap.hooks`;
 ``harvester.app.ros.session.chain`` puts them before the daemon's own). The hooks only
-copy a few numbers and put one tuple on a bounded queue (never waiting: a full queue
-drops the item and counts it); one publisher thread builds the messages
-(:mod:`harvester.app.ros.messages`), serializes each once to ROS 2 CDR and hands the
-same bytes to every :class:`Output` that wants its
-topic. So the control loop pays for a clock read and a queue put, at the decimated rate.
+copy a few numbers and put one tuple on a queue, never waiting (joint states beyond
+``ros.queue_size`` waiting are dropped and counted; events never are); one publisher
+thread builds the messages (:mod:`harvester.app.ros.messages`), serializes each once to
+ROS 2 CDR and hands the same bytes to every :class:`Output` that wants its topic. So the
+control loop pays for a clock read and a queue put, at the decimated rate.
 
 What goes out:
 
@@ -73,7 +73,10 @@ class Tap:
         self.ns = ros.namespace
         self.wanted: frozenset[m.Topic] = frozenset().union(*(o.topics for o in self.outputs))
         self._paused = paused
-        self._queue: queue.Queue[tuple[Any, ...]] = queue.Queue(maxsize=ros.queue_size)
+        # joint states (the only high-rate item) are dropped past ros.queue_size waiting;
+        # the events (states, motions, attempts, frames: a few per attempt) never are
+        self._queue: queue.Queue[tuple[Any, ...]] = queue.Queue()
+        self._limit = ros.queue_size
         self._thread: threading.Thread | None = None
         self._log = get_logger("harvester.app.ros")
         self.dropped = 0
@@ -105,7 +108,7 @@ class Tap:
     def close(self) -> None:
         """Send what is queued (within :data:`CLOSE_TIMEOUT_S`), then close the outputs."""
         if self._thread is not None:
-            self._put(("quit",), block=True)
+            self._put(("quit",))
             self._thread.join(timeout=CLOSE_TIMEOUT_S)
             self._thread = None
         for out in self.outputs:
@@ -132,11 +135,14 @@ class Tap:
         now = self._clock() if t is None else t
         return self._epoch_ns + int((now - self._clock0) * 1e9)
 
-    def _put(self, item: tuple[Any, ...], block: bool = False) -> None:
-        try:
-            self._queue.put(item, block=block, timeout=CLOSE_TIMEOUT_S if block else None)
-        except queue.Full:
-            self.dropped += 1
+    def _put(self, item: tuple[Any, ...]) -> None:
+        self._queue.put_nowait(item)
+
+    def _put_joint(self, item: tuple[Any, ...]) -> None:
+        if self._queue.qsize() >= self._limit:
+            self.dropped += 1  # the publisher is behind: this sample is lost, not the loop
+        else:
+            self._queue.put_nowait(item)
 
     def on_start(self, ctx: Any) -> None:
         dev = ctx.devices
@@ -156,8 +162,9 @@ class Tap:
                 return
             nxt = self._next_joint + self._period
             self._next_joint = nxt if nxt > now else now + self._period
-            self._put(("joint", self._stamp(now), np.array(info.state.position, dtype=float),
-                       np.array(info.state.velocity, dtype=float), _flags(info.state)))
+            self._put_joint(("joint", self._stamp(now),
+                             np.array(info.state.position, dtype=float),
+                             np.array(info.state.velocity, dtype=float), _flags(info.state)))
         except Exception:  # never brake a motion for telemetry
             self.dropped += 1
 
