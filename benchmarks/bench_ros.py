@@ -7,6 +7,9 @@ Run: ``.venv/bin/python benchmarks/bench_ros.py [--quick]``
   (Zenoh, loopback) JointState messages as fast as it can, to a subscriber in a child
   process that counts what arrives; baseline: a bare Zenoh ``put`` of the same bytes (no
   building, no serializing).
+* Costs: the CPU time (``time.thread_time``) the hook takes from the control thread each
+  cycle, and the publisher thread's per joint state (these do not count the machine's
+  other load, which the jitter figures do).
 * Jitter: the real :class:`~harvester.motion.executor.TrajectoryExecutor` streams a
   trajectory at 250 Hz on the real clock to an ideal in-memory arm; the period jitter is
   ``|interval between cycles - 1/250 s|``. Three conditions, interleaved in rounds so load
@@ -206,10 +209,13 @@ def loop_jitter(config: Config, trajectory, kin, tap=None) -> np.ndarray:
     if tap is not None:
         tap.on_start(ctx)
         on_cycle = tap.on_cycle
+        costs = tap.cycle_costs
 
         def monitor(info):
             stamps.append(time.perf_counter())
+            t = time.thread_time()  # CPU time of this thread: not the machine's other load
             on_cycle(ctx, info)
+            costs.append(time.thread_time() - t)
     else:
         def monitor(info):
             stamps.append(time.perf_counter())
@@ -228,7 +234,18 @@ def jitter(endpoint: str, child: Child, rounds: int, seconds: float) -> dict:
     taps = {}
     for rate in ("50", "250"):
         cfg = _config(endpoint, float(rate))
-        taps[rate] = (cfg, Tap([Bridge(cfg.ros).open()], cfg.ros).start())
+        tap = Tap([Bridge(cfg.ros).open()], cfg.ros)
+        tap.cycle_costs, tap.item_costs = [], []  # what the hook and the thread cost
+        handle = tap._handle
+
+        def timed(item, handle=handle, costs=tap.item_costs):
+            t = time.thread_time()  # the thread's CPU time: what it takes from the loop
+            handle(item)
+            if item[0] == "joint":
+                costs.append(time.thread_time() - t)
+
+        tap._handle = timed
+        taps[rate] = (cfg, tap.start())
         _connected(child)
     published = {"50": 0, "250": 0}
     loop_jitter(base_config, trajectory, kin)  # warm-up
@@ -238,9 +255,12 @@ def jitter(endpoint: str, child: Child, rounds: int, seconds: float) -> dict:
             before = tap.sent["joint_states"]
             runs[rate].append(loop_jitter(base_config, trajectory, kin, tap))
             published[rate] += tap.sent["joint_states"] - before
+    costs = {rate: {"hook_us": [1e6 * float(np.percentile(t.cycle_costs, q)) for q in (50, 99)],
+                    "thread_us": [1e6 * float(np.percentile(t.item_costs, q)) for q in (50, 99)]}
+             for rate, (_c, t) in taps.items()}
     for _cfg, tap in taps.values():
         tap.close()
-    out = {}
+    out = {"costs": costs}
     for name, parts in runs.items():
         j = np.concatenate(parts)
         # p99 of each round, then their median: a burst of load from other processes in
@@ -285,6 +305,12 @@ def report(r: dict) -> None:
         print(f"  {label:40s} {s['p50']:7.3f} {s['p99']:7.3f} {s['p99_pooled']:10.3f} "
               f"{s['max']:7.3f} {s['cycles']:7d}")
     print("  (p99: the median of the rounds' p99s; pooled: over every cycle of every round)")
+    for rate in ("50", "250"):
+        c = j["costs"][rate]
+        print(f"  at {rate:>3s} Hz: the hook costs the control thread {c['hook_us'][0]:.1f} us "
+              f"(p99 {c['hook_us'][1]:.1f}) of CPU a cycle; the publisher thread "
+              f"{c['thread_us'][0]:.0f} us (p99 {c['thread_us'][1]:.0f}) of CPU per joint "
+              f"state (JointState + TF)")
     print(f"  p99 added by the bridge (median over rounds of bridge p99 - baseline p99 of "
           f"the same round): {j['50']['added_p99']:+.3f} ms at 50 Hz, "
           f"{j['250']['added_p99']:+.3f} ms at 250 Hz (goal <= {GOAL_ADDED_MS} ms); "
@@ -302,6 +328,10 @@ def rows(quick: bool = False) -> list[Row]:
         Row("ros", "control loop p99 jitter added by the bridge at 50 Hz (paired rounds)",
             round(j["50"]["added_p99"], 3), "ms", None, "", f"<= {GOAL_ADDED_MS} ms",
             better=""),
+        Row("ros", "hook CPU time per control cycle, bridge at 50 Hz (p99)",
+            round(j["costs"]["50"]["hook_us"][1], 1), "us", better=""),
+        Row("ros", "publisher thread CPU time per joint state, JointState + TF (p50)",
+            round(j["costs"]["50"]["thread_us"][0]), "us", better=""),
         Row("ros", f"control loop p99 jitter, bridge at 50 Hz ({RATE_HZ:.0f} Hz loop)",
             round(j["50"]["p99"], 3), "ms", round(j["none"]["p99"], 3), "no bridge", goal),
         Row("ros", f"control loop p99 jitter, bridge at 250 Hz ({RATE_HZ:.0f} Hz loop)",
