@@ -285,3 +285,139 @@ def test_jazzy_and_kilted_share_every_hash():
     kilted = get_typestore(Stores.ROS2_KILTED)
     for topic in m.RECORDER_TOPICS:
         assert kilted.hash_rihs01(topic.type) == m.type_hash(topic.type), topic.type
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.tuples(st.floats(-0.3, 0.3), st.floats(0.1, 0.5), st.floats(0.0, 0.4)),
+       st.tuples(st.floats(0.005, 0.06), st.floats(0.005, 0.06), st.floats(0.005, 0.06)))
+def test_every_marker_is_exactly_its_block(lo, size):
+    lo = np.array(lo)
+    hi = lo + np.array(size)
+    bounds = block_bounds(lo, hi)
+    markers = m.roi_markers(STAMP, bounds, np.zeros((4, 3, 3), bool)).markers
+    for i, mk in enumerate(markers):
+        layer, rest = divmod(i, 9)
+        r, c = divmod(rest, 3)
+        a, b = bounds[layer, r, c]
+        p, s = mk.pose.position, mk.scale
+        assert np.allclose([p.x - s.x / 2, p.y - s.y / 2, p.z - s.z / 2], a)
+        assert np.allclose([p.x + s.x / 2, p.y + s.y / 2, p.z + s.z / 2], b)
+
+
+# --------------------------------------------------------------------------------------
+# The tap, on fake devices and a fake clock (no network)
+# --------------------------------------------------------------------------------------
+
+
+class _Out:
+    """An output keeping every message it is handed, decoded."""
+
+    def __init__(self, topics):
+        self.topics = frozenset(topics)
+        self.got: list[tuple[str, object, int]] = []
+        self.closed = False
+
+    def write(self, topic, data, stamp_ns):
+        self.got.append((topic.name, STORE.deserialize_cdr(data, topic.type), stamp_ns))
+
+    def close(self):
+        self.closed = True
+
+
+def _fake_ctx(clock):
+    from types import SimpleNamespace
+
+    from harvester.config import Config
+    from harvester.hardware import JointState
+    from harvester.motion.scara import ScaraKinematics
+
+    state = JointState(np.array([0.1, 1.2, 0.05]), np.zeros(3), 0.0, enabled=True, homed=True)
+    arm = SimpleNamespace(read_state=lambda: state)
+    devices = SimpleNamespace(arm=arm, clock=clock, name="fake",
+                              camera_to_arm=Transform.from_translation([0.0, -0.05, 0.15]))
+    config = Config()
+    return SimpleNamespace(devices=devices, kinematics=ScaraKinematics.from_config(config.arm),
+                           frame=None, attempt=None, results=[], fault=None, config=config,
+                           run_id=1), state
+
+
+@pytest.mark.parametrize("rate", [10.0, 50.0, 125.0])
+def test_joint_states_are_decimated_to_the_configured_rate(rate):
+    from types import SimpleNamespace
+
+    from harvester.app.ros.tap import Tap
+
+    now = [100.0]
+    ctx, state = _fake_ctx(lambda: now[0])
+    # a queue long enough for four seconds of samples offered at once (no real time here)
+    ros = config_from_mapping({"ros": {"joint_state_rate_hz": rate, "queue_size": 10000}}).ros
+    out = _Out([m.JOINTS, m.TF])
+    with Tap([out], ros) as tap:
+        tap.on_start(ctx)
+        for _ in range(250 * 4):  # four seconds of 250 Hz control cycles
+            now[0] += 1 / 250
+            tap.on_cycle(ctx, SimpleNamespace(state=state))
+    assert out.closed
+    joints = [(msg, ns) for name, msg, ns in out.got if name == "joint_states"]
+    assert abs(len(joints) - (1 + 4 * rate)) <= 1  # the one at the start, then the rate
+    stamps = np.array([ns for _, ns in joints[1:]], dtype=float) / 1e9
+    assert np.allclose(np.diff(stamps), 1 / rate, atol=1 / 250 + 1e-6)
+    assert len([1 for name, _, _ in out.got if name == "/tf"]) == len(joints)
+
+
+def test_a_tap_hook_never_raises_into_the_control_loop():
+    from harvester.app.ros.tap import Tap
+
+    ctx, _ = _fake_ctx(lambda: 0.0)
+    tap = Tap([_Out([m.JOINTS])], config_from_mapping({}).ros)
+    tap.on_cycle(ctx, object())  # no .state: counted as dropped, not raised
+    assert tap.dropped == 1
+    tap.close()
+
+
+def test_chain_calls_each_hook_in_order():
+    from harvester.app.ros.session import chain
+
+    calls = []
+    assert chain(None, None) is None
+    one = chain(None, lambda *a: calls.append(("a", a)))
+    one(1)
+    both = chain(lambda *a: calls.append(("b", a)), None, lambda *a: calls.append(("c", a)))
+    both(2, 3)
+    assert calls == [("a", (1,)), ("b", (2, 3)), ("c", (2, 3))]
+
+
+def test_a_slow_output_loses_joint_states_never_events():
+    import threading
+    from types import SimpleNamespace
+
+    from harvester.app.ros.tap import Tap
+
+    gate = threading.Event()
+
+    class Slow(_Out):
+        def write(self, topic, data, stamp_ns):
+            gate.wait(30)
+            super().write(topic, data, stamp_ns)
+
+    now = [0.0]
+    ctx, state = _fake_ctx(lambda: now[0])
+    out = Slow([m.JOINTS, m.DIAGNOSTICS])
+    tap = Tap([out], config_from_mapping({"ros": {"queue_size": 5}}).ros).start()
+    tap.on_start(ctx)
+    for _ in range(100):
+        now[0] += 0.1  # every cycle is due
+        tap.on_cycle(ctx, SimpleNamespace(state=state))
+    for state_name in ("detect", "align", "cut"):
+        tap.on_enter(state_name, ctx)
+    assert tap.dropped >= 90
+    gate.set()
+    tap.close()
+    joints = [1 for name, _, _ in out.got if name == "joint_states"]
+    assert len(joints) + tap.dropped == 101  # each sample sent or counted as dropped
+    states = [msg.status[0].values[0].value for name, msg, _ in out.got
+              if name == "/diagnostics"]
+    assert {"detect", "align", "cut"} <= set(states)  # every state entry got through
+    last = [msg for name, msg, _ in out.got if name == "/diagnostics"][-1]
+    link = {kv.key: kv.value for kv in last.status[2].values}
+    assert int(link["bridge_dropped"]) == tap.dropped
