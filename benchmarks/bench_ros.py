@@ -15,7 +15,9 @@ Run: ``.venv/bin/python benchmarks/bench_ros.py [--quick]``
   ``|interval between cycles - 1/250 s|``. Three conditions, interleaved in rounds so load
   on the machine hits them alike: no bridge (baseline), the bridge with its default
   JointState rate (50 Hz, every 5th cycle), and the bridge at the full control rate
-  (250 Hz). Each bridge run publishes to the child subscriber. The p99 is the median of
+  (250 Hz), and, for the recorder, the bridge at 50 Hz with ``--record``'s recorder
+  process taking a 1280x720 RGB-D capture every 0.5 s. Each bridge run publishes to the
+  child subscriber. The p99 is the median of
   the rounds' p99s (the pooled p99 and the max are printed too). Goal: the bridge adds at
   most 0.3 ms to the p99 jitter.
 """
@@ -25,6 +27,8 @@ from __future__ import annotations
 import argparse
 import multiprocessing as mp
 import sys
+import tempfile
+import threading
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -200,6 +204,32 @@ def _trajectory(config: Config, seconds: float):
     return planner.plan(np.array(points)), kin
 
 
+#: A camera capture every this many seconds in the recorder condition.
+CAPTURE_S = 0.5
+
+
+def _frames(config: Config) -> list:
+    """Two 1280x720 RGB-D frames with some structure (noise would not compress)."""
+    from harvester.hardware import CameraIntrinsics, RGBDFrame
+
+    c = config.camera
+    k = CameraIntrinsics(c.width, c.height, c.fx, c.fy, c.cx, c.cy)
+    v, u = np.mgrid[0:c.height, 0:c.width]
+    out = []
+    for shift in (0, 40):
+        rgb = np.stack([(u + shift) % 256, v % 256, (u + v) % 256], axis=-1).astype(np.uint8)
+        depth = (0.3 + 0.0002 * ((u + shift) % 500)).astype(np.float32)
+        out.append(RGBDFrame(rgb, depth, k, 0.0))
+    return out
+
+
+def _capture(tap, frames: list, stop: threading.Event) -> None:
+    i = 0
+    while not stop.wait(CAPTURE_S):
+        tap._put(("frame", tap._stamp(), frames[i % len(frames)]))
+        i += 1
+
+
 def loop_jitter(config: Config, trajectory, kin, tap=None) -> np.ndarray:
     """Run ``trajectory`` on the real clock; the cycle intervals' deviation from 1/rate, ms."""
     arm = IdealArm(trajectory.start_position)
@@ -226,15 +256,20 @@ def loop_jitter(config: Config, trajectory, kin, tap=None) -> np.ndarray:
 
 def jitter(endpoint: str, child: Child, rounds: int, seconds: float) -> dict:
     from harvester.app.ros.bridge import Bridge
+    from harvester.app.ros.recorder import RecorderProcess
     from harvester.app.ros.tap import Tap
 
     base_config = config_from_mapping({"motion": {"control_rate_hz": RATE_HZ}})
     trajectory, kin = _trajectory(base_config, seconds)
-    runs: dict[str, list[np.ndarray]] = {"none": [], "50": [], "250": []}
+    runs: dict[str, list[np.ndarray]] = {"none": [], "50": [], "250": [], "rec": []}
     taps = {}
-    for rate in ("50", "250"):
-        cfg = _config(endpoint, float(rate))
-        tap = Tap([Bridge(cfg.ros).open()], cfg.ros)
+    scratch = tempfile.TemporaryDirectory()
+    for rate in ("50", "250", "rec"):
+        cfg = _config(endpoint, 250.0 if rate == "250" else 50.0)
+        outputs = [Bridge(cfg.ros).open()]
+        if rate == "rec":  # and the recorder, as --record runs it (its own process)
+            outputs.append(RecorderProcess(Path(scratch.name) / "bench.mcap"))
+        tap = Tap(outputs, cfg.ros)
         tap.cycle_costs, tap.item_costs = [], []  # what the hook and the thread cost
         handle = tap._handle
 
@@ -247,19 +282,25 @@ def jitter(endpoint: str, child: Child, rounds: int, seconds: float) -> dict:
         tap._handle = timed
         taps[rate] = (cfg, tap.start())
         _connected(child)
-    published = {"50": 0, "250": 0}
+    published = {"50": 0, "250": 0, "rec": 0}
+    frames = _frames(base_config)
     loop_jitter(base_config, trajectory, kin)  # warm-up
     for _ in range(rounds):
         runs["none"].append(loop_jitter(base_config, trajectory, kin))
         for rate, (_cfg, tap) in taps.items():
             before = tap.sent["joint_states"]
+            stop = threading.Event()
+            if rate == "rec":  # a capture every CAPTURE_S while the arm moves
+                threading.Thread(target=_capture, args=(tap, frames, stop), daemon=True).start()
             runs[rate].append(loop_jitter(base_config, trajectory, kin, tap))
+            stop.set()
             published[rate] += tap.sent["joint_states"] - before
     costs = {rate: {"hook_us": [1e6 * float(np.percentile(t.cycle_costs, q)) for q in (50, 99)],
                     "thread_us": [1e6 * float(np.percentile(t.item_costs, q)) for q in (50, 99)]}
-             for rate, (_c, t) in taps.items()}
+             for rate, (_c, t) in taps.items() if rate != "rec"}
     for _cfg, tap in taps.values():
         tap.close()
+    scratch.cleanup()
     out = {"costs": costs}
     for name, parts in runs.items():
         j = np.concatenate(parts)
@@ -269,7 +310,7 @@ def jitter(endpoint: str, child: Child, rounds: int, seconds: float) -> dict:
                      "p99": float(np.median([np.percentile(p, 99) for p in parts])),
                      "p99_pooled": float(np.percentile(j, 99)),
                      "max": float(j.max()), "cycles": len(j) + len(parts)}
-    for rate in ("50", "250"):  # rounds are interleaved: pair each with its baseline
+    for rate in ("50", "250", "rec"):  # rounds are interleaved: pair each with its baseline
         added = [np.percentile(b, 99) - np.percentile(a, 99)
                  for a, b in zip(runs["none"], runs[rate], strict=True)]
         out[rate]["added_p99"] = float(np.median(added))
@@ -300,7 +341,8 @@ def report(r: dict) -> None:
           f"{'cycles':>7s}")
     for key, label in (("none", "no bridge (baseline)"),
                        ("50", "bridge, JointState 50 Hz (default)"),
-                       ("250", "bridge, JointState 250 Hz (every cycle)")):
+                       ("250", "bridge, JointState 250 Hz (every cycle)"),
+                       ("rec", f"bridge 50 Hz + recorder, capture/{CAPTURE_S:g} s")):
         s = j[key]
         print(f"  {label:40s} {s['p50']:7.3f} {s['p99']:7.3f} {s['p99_pooled']:10.3f} "
               f"{s['max']:7.3f} {s['cycles']:7d}")
@@ -313,7 +355,8 @@ def report(r: dict) -> None:
               f"state (JointState + TF)")
     print(f"  p99 added by the bridge (median over rounds of bridge p99 - baseline p99 of "
           f"the same round): {j['50']['added_p99']:+.3f} ms at 50 Hz, "
-          f"{j['250']['added_p99']:+.3f} ms at 250 Hz (goal <= {GOAL_ADDED_MS} ms); "
+          f"{j['250']['added_p99']:+.3f} ms at 250 Hz (goal <= {GOAL_ADDED_MS} ms), "
+          f"{j['rec']['added_p99']:+.3f} ms with the recorder; "
           f"JointState published {j['published']}")
 
 
@@ -336,6 +379,9 @@ def rows(quick: bool = False) -> list[Row]:
             round(j["50"]["p99"], 3), "ms", round(j["none"]["p99"], 3), "no bridge", goal),
         Row("ros", f"control loop p99 jitter, bridge at 250 Hz ({RATE_HZ:.0f} Hz loop)",
             round(j["250"]["p99"], 3), "ms", round(j["none"]["p99"], 3), "no bridge", goal),
+        Row("ros", f"control loop p99 jitter, bridge 50 Hz + recorder, a capture every "
+            f"{CAPTURE_S:g} s", round(j["rec"]["p99"], 3), "ms", round(j["none"]["p99"], 3),
+            "no bridge"),
     ]
 
 

@@ -421,3 +421,37 @@ def test_a_slow_output_loses_joint_states_never_events():
     last = [msg for name, msg, _ in out.got if name == "/diagnostics"][-1]
     link = {kv.key: kv.value for kv in last.status[2].values}
     assert int(link["bridge_dropped"]) == tap.dropped
+
+
+def test_images_wait_while_the_arm_moves_and_go_out_once_it_rests():
+    import time
+    from types import SimpleNamespace
+
+    from harvester.app.ros.tap import Tap
+    from harvester.hardware import CameraIntrinsics, RGBDFrame
+
+    ctx, state = _fake_ctx(time.monotonic)
+    out = _Out([m.JOINTS, m.RGB, m.DEPTH, m.INFO])
+    tap = Tap([out], config_from_mapping({"ros": {"joint_state_rate_hz": 100.0}}).ros).start()
+    tap.on_start(ctx)
+    frame = RGBDFrame(np.zeros((48, 64, 3), np.uint8), np.ones((48, 64), np.float32),
+                      CameraIntrinsics(64, 48, 50.0, 50.0, 32.0, 24.0), 0.0)
+    ctx.frame = frame
+
+    def images():
+        return [name for name, _, _ in out.got if "image_raw" in name]
+
+    # a motion streams joint states; a capture arrives in the middle of it
+    deadline = time.monotonic() + 0.6
+    tap.on_cycle(ctx, SimpleNamespace(state=state))
+    tap.before_motion(ctx, np.zeros((2, 3)))  # queues the new frame
+    while time.monotonic() < deadline:
+        tap.on_cycle(ctx, SimpleNamespace(state=state))
+        time.sleep(0.002)
+        assert images() == []  # never while joint states keep coming
+    end = time.monotonic() + 30
+    while not images() and time.monotonic() < end:
+        time.sleep(0.01)
+    tap.close()
+    assert sorted(images()) == ["camera/color/image_raw", "camera/depth/image_raw"]
+    assert [name for name, _, _ in out.got].count("camera/color/camera_info") == 1

@@ -406,9 +406,12 @@ def image_rgb(ns: int, rgb: np.ndarray, namespace: str = "") -> Any:
 
 def image_depth(ns: int, depth: np.ndarray, namespace: str = "") -> Any:
     """A ``16UC1`` depth image in millimetres (0: no measurement), the RealSense way."""
-    d = np.asarray(depth, dtype=np.float64)
-    mm = np.where(np.isfinite(d) & (d > 0), np.round(d * 1000.0), 0.0)
-    a = np.ascontiguousarray(np.clip(mm, 0, 65535).astype("<u2"))
+    d = np.asarray(depth, dtype=np.float32)
+    mm = np.nan_to_num(d, nan=0.0, posinf=0.0, neginf=0.0)
+    mm *= 1000.0
+    mm += 0.5  # rounds to the nearest millimetre in the cast below
+    np.clip(mm, 0.0, 65535.0, out=mm)
+    a = mm.astype("<u2")
     h, w = a.shape
     return _T[IMAGE](header=header(ns, frame("camera_optical", namespace)), height=h, width=w,
                      encoding="16UC1", is_bigendian=0, step=2 * w,

@@ -16,6 +16,8 @@ message counts, time span; a file that is not a readable MCAP is a
 
 from __future__ import annotations
 
+import contextlib
+import struct
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,7 +32,8 @@ LIBRARY = "strawberry-harvester recorder (rosbags CDR)"
 class Recorder:
     """An :class:`~harvester.app.ros.tap.Output` writing MCAP to ``path``."""
 
-    def __init__(self, path: str | Path, namespace: str = "", images: bool = True) -> None:
+    def __init__(self, path: str | Path, namespace: str = "", images: bool = True,
+                 compression: str = "zstd") -> None:
         from mcap.writer import CompressionType, Writer
 
         self.path = Path(path)
@@ -44,7 +47,7 @@ class Recorder:
         except OSError as exc:
             raise DataError(f"--record {self.path}: cannot write there: "
                             f"{exc.strerror or exc}") from None
-        self._writer = Writer(self._file, compression=CompressionType.ZSTD)
+        self._writer = Writer(self._file, compression=CompressionType[compression.upper()])
         self._writer.start(profile="ros2", library=LIBRARY)
         self._schemas: dict[str, int] = {}
         self._channels: dict[m.Topic, int] = {}
@@ -79,6 +82,85 @@ class Recorder:
         finally:
             self._file.close()
             self._file = None
+
+
+class RecorderProcess:
+    """A :class:`Recorder` in a child process: the same output, but the chunks' zstd
+    compression (which holds the interpreter lock for milliseconds per chunk) happens
+    there, so a capture's images never delay this process's control loop. The serialized
+    messages go through a pipe (the writes release the lock); a full pipe makes only the
+    tap's publisher thread wait. An :class:`~harvester.app.ros.tap.Output`."""
+
+    def __init__(self, path: str | Path, namespace: str = "", images: bool = True) -> None:
+        import multiprocessing as mp
+
+        self.path = Path(path)
+        topics = set(m.RECORDER_TOPICS)
+        if not images:
+            topics -= {m.RGB, m.DEPTH, m.INFO}
+        self.topics = frozenset(topics)
+        self._index = {t: i for i, t in enumerate(m.RECORDER_TOPICS)}
+        ctx = mp.get_context("spawn")  # never fork a process that runs Zenoh's threads
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_record_in_child,
+                                 args=(str(self.path), namespace, images, child),
+                                 name="mcap-recorder", daemon=True)
+        self._proc.start()
+        child.close()
+        answer = self._conn.recv() if self._conn.poll(60) else "the recorder did not start"
+        if answer != "ok":
+            self._proc.join(5)
+            raise DataError(str(answer))
+        self._broken = False
+        self.messages = 0
+
+    def write(self, topic: m.Topic, data: bytes, stamp_ns: int) -> None:
+        if self._broken:
+            return
+        try:
+            self._conn.send_bytes(struct.pack("<HQ", self._index[topic], stamp_ns))
+            self._conn.send_bytes(data)
+        except OSError as exc:
+            self._broken = True
+            raise DataError(f"--record {self.path}: the recorder process is gone: {exc}") from None
+        self.messages += 1
+
+    def close(self) -> None:
+        if self._proc is None:
+            return
+        try:
+            if not self._broken:
+                self._conn.send_bytes(b"")
+                if self._conn.poll(120):
+                    self._conn.recv()
+        except (OSError, EOFError):
+            pass
+        finally:
+            self._proc.join(30)
+            self._conn.close()
+            self._proc = None
+
+
+def _record_in_child(path: str, namespace: str, images: bool, conn: Any) -> None:
+    try:
+        rec = Recorder(path, namespace, images)
+    except Exception as exc:
+        conn.send(str(exc))
+        return
+    conn.send("ok")
+    try:
+        while True:
+            header = conn.recv_bytes()
+            if not header:
+                break
+            index, stamp = struct.unpack("<HQ", header)
+            rec.write(m.RECORDER_TOPICS[index], conn.recv_bytes(), stamp)
+    except EOFError:
+        pass  # the parent died: close the file properly all the same
+    finally:
+        rec.close()
+        with contextlib.suppress(OSError):
+            conn.send(rec.messages)
 
 
 @dataclass(frozen=True)

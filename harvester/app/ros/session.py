@@ -49,12 +49,13 @@ def build_tap(args: argparse.Namespace, config: Config, handler: Any = None,
     try:
         if args.record:
             from harvester.app.cli.options import output_file
-            from harvester.app.ros.recorder import Recorder
+            from harvester.app.ros.recorder import RecorderProcess
 
             if not str(args.record).endswith(".mcap"):
                 raise UsageError(f"--record {args.record}: expected a file name ending in .mcap")
-            outputs.append(Recorder(output_file(args.record, "--record"), config.ros.namespace,
-                                    images=config.ros.record_images))
+            outputs.append(RecorderProcess(output_file(args.record, "--record"),
+                                           config.ros.namespace,
+                                           images=config.ros.record_images))
         if args.ros:
             from harvester.app.ros.bridge import Bridge
 

@@ -22,6 +22,10 @@ What goes out:
 * for the recorder only: each captured frame (RGB, depth, CameraInfo), the target's point
   cloud (the frame's points inside its 36 blocks, arm frame, coloured), and each motion's
   planned path and executed path (the measured tool points, at the joint-state rate).
+  Frames and clouds (milliseconds of work each) wait while the arm streams a motion (joint
+  states within the last ``max(0.1 s, 3 / joint_state_rate_hz)``) and go out, with their
+  own time stamps, once it rests; a recording's messages are therefore not all in log-time
+  order in the file (MCAP readers sort them).
 
 Time stamps are wall-clock nanoseconds: the epoch time when the devices were started plus
 the devices' clock since then (simulated time in the simulator, so a recording replays at
@@ -34,7 +38,7 @@ import contextlib
 import queue
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable, Iterable
 from dataclasses import replace
 from typing import Any, Protocol
@@ -47,6 +51,8 @@ from harvester.logs import get_logger
 
 #: Bounded wait for the publisher thread to drain the queue at close, s.
 CLOSE_TIMEOUT_S = 30.0
+#: Items whose building and writing take milliseconds: held back while the arm moves.
+HEAVY = ("frame", "cloud")
 
 
 class Output(Protocol):
@@ -97,6 +103,11 @@ class Tap:
         self._camera_to_arm: Any = None
         self._executed: list[np.ndarray] = []
         self._next_diag = 0.0
+        # the heavy items (a frame's images, a target's cloud) wait while the arm streams a
+        # motion, so their building and writing never compete with the control loop
+        self._deferred: deque[tuple[Any, ...]] = deque()
+        self._last_joint = -np.inf
+        self._quiet_s = max(0.1, 3.0 / ros.joint_state_rate_hz)
 
     # ------------------------------------------------------------------ life
 
@@ -227,26 +238,46 @@ class Tap:
 
     # ------------------------------------------------------------------ publisher thread
 
+    def _moving(self) -> bool:
+        """Whether the arm is streaming a motion: joint states came in lately."""
+        return time.monotonic() - self._last_joint < self._quiet_s
+
     def _work(self) -> None:
         while True:
-            wait = max(0.0, self._next_diag - time.monotonic())
-            try:
-                item = self._queue.get(timeout=min(wait, 1.0) if wait > 0 else 0.0)
-            except queue.Empty:
-                item = None
+            if self._deferred and not self._moving():
+                item: tuple[Any, ...] | None = self._deferred.popleft()  # at rest: now
+            else:
+                wait = max(0.0, self._next_diag - time.monotonic())
+                if self._deferred:
+                    wait = min(wait, self._quiet_s / 2)
+                try:
+                    item = self._queue.get(timeout=min(wait, 1.0) if wait > 0 else 0.0)
+                except queue.Empty:
+                    item = None
             if item is not None and item[0] == "quit":
+                for deferred in self._deferred:  # the run is over: nothing moves now
+                    self._safe(deferred)
+                self._deferred.clear()
                 self._flush_executed(self._last_stamp())
                 self._diagnostics(self._last_stamp())
                 return
-            try:
-                if item is not None:
-                    self._handle(item)
-                if time.monotonic() >= self._next_diag:
-                    self._diagnostics(self._last_stamp() if item is None else item[1])
-            except Exception as exc:  # a bad item must not stop the thread
-                self.errors += 1
-                self._log.error("ros_publish_failed", item=item[0] if item else None,
-                                error=repr(exc))
+            if item is not None and item[0] in HEAVY and self._moving():
+                self._deferred.append(item)  # images wait for the arm to rest
+                continue
+            if item is not None:
+                self._safe(item)
+            if time.monotonic() >= self._next_diag:
+                self._safe(("diagnostics", self._last_stamp() if item is None else item[1]))
+
+    def _safe(self, item: tuple[Any, ...]) -> None:
+        try:
+            if item[0] == "diagnostics":
+                self._diagnostics(item[1])
+            else:
+                self._handle(item)
+        except Exception as exc:  # a bad item must not stop the thread
+            self.errors += 1
+            self._log.error("ros_publish_failed", item=item[0], error=repr(exc))
 
     def _last_stamp(self) -> int:
         """Now, on the stamps' time base (the devices' clock, read from this thread)."""
@@ -268,6 +299,7 @@ class Tap:
         kind, ns = item[0], item[1]
         if kind == "joint":
             _, _, q, v, self._arm_flags = item
+            self._last_joint = time.monotonic()
             self._emit(m.JOINTS, lambda: m.joint_state(ns, q, v), ns)
             tool = None if self._kin is None else self._kin.fk(q)
             if tool is not None:
