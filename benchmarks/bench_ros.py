@@ -223,6 +223,13 @@ def _frames(config: Config) -> list:
     return out
 
 
+def _drained(tap, timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while (tap._deferred or not tap._queue.empty()) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    time.sleep(0.3)  # the last item in hand, and the recorder process's writing
+
+
 def _capture(tap, frames: list, stop: threading.Event) -> None:
     i = 0
     while not stop.wait(CAPTURE_S):
@@ -285,16 +292,22 @@ def jitter(endpoint: str, child: Child, rounds: int, seconds: float) -> dict:
     published = {"50": 0, "250": 0, "rec": 0}
     frames = _frames(base_config)
     loop_jitter(base_config, trajectory, kin)  # warm-up
-    for _ in range(rounds):
-        runs["none"].append(loop_jitter(base_config, trajectory, kin))
-        for rate, (_cfg, tap) in taps.items():
+    order = ["none", *taps]
+    for r in range(rounds):
+        # each round in another order, so no condition always follows another's leftovers
+        for name in order[r % len(order):] + order[:r % len(order)]:
+            if name == "none":
+                runs["none"].append(loop_jitter(base_config, trajectory, kin))
+                continue
+            _cfg, tap = taps[name]
             before = tap.sent["joint_states"]
             stop = threading.Event()
-            if rate == "rec":  # a capture every CAPTURE_S while the arm moves
+            if name == "rec":  # a capture every CAPTURE_S while the arm moves
                 threading.Thread(target=_capture, args=(tap, frames, stop), daemon=True).start()
-            runs[rate].append(loop_jitter(base_config, trajectory, kin, tap))
+            runs[name].append(loop_jitter(base_config, trajectory, kin, tap))
             stop.set()
-            published[rate] += tap.sent["joint_states"] - before
+            published[name] += tap.sent["joint_states"] - before
+            _drained(tap)  # the held-back images go out before the next condition runs
     costs = {rate: {"hook_us": [1e6 * float(np.percentile(t.cycle_costs, q)) for q in (50, 99)],
                     "thread_us": [1e6 * float(np.percentile(t.item_costs, q)) for q in (50, 99)]}
              for rate, (_c, t) in taps.items() if rate != "rec"}

@@ -5,7 +5,9 @@ The file has the ``ros2`` profile; each type's schema is its ``ros2msg`` definit
 its dependencies (from rosbags, :func:`~harvester.app.ros.messages.msgdef`) and each
 message is the same ROS 2 CDR bytes the bridge publishes (``cdr`` encoding), so what
 ``mcap_ros2.decoder.DecoderFactory`` (Foxglove, ``ros2 bag``) reads back is exactly what went
-out on Zenoh. Chunks are zstd-compressed. (mcap-ros2-support's own ``Writer`` encodes
+out on Zenoh. Chunks are zstd-compressed; ``--record`` runs the :class:`Recorder` in a
+child process (:class:`RecorderProcess`), where that compression cannot hold up the
+control loop's interpreter lock. (mcap-ros2-support's own ``Writer`` encodes
 dictionaries itself; writing rosbags' bytes through the ``mcap`` writer keeps a single
 encoder for the bridge and the recorder.)
 
