@@ -181,6 +181,9 @@ def test_bridge_publishes_rmw_zenoh_topics_and_obeys_the_token(tmp_path):
     assert names == {"harvester: state", "harvester: arm", "harvester: link"}
     levels = [d.status[0].level for d in decoded["diagnostics"]]
     assert 1 in levels  # WARN while paused
+    links = [{kv.key: kv.value for kv in d.status[2].values} for d in decoded["diagnostics"]]
+    assert any(int(link["zenoh_peers"]) >= 1 for link in links)  # the listener, connected
+    assert max(int(link["control_refused"]) for link in links) >= 2
 
 
 def test_bridge_announces_rmw_zenoh_liveliness_tokens(tmp_path):

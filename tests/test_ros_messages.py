@@ -141,6 +141,9 @@ def test_diagnostics_levels():
     bad = _roundtrip(m.diagnostics(STAMP, m.Health("sim", "fault", None, "estop", True, True,
                                                    True, None, dropped=2)), m.DIAGNOSTIC_ARRAY)
     assert [s.level for s in bad.status] == [m.ERROR, m.ERROR, m.WARN]
+    broken = m.diagnostics(STAMP, m.Health("sim", "detect", None, None,
+                                           link={"recorder_ok": False, "zenoh_peers": 1}))
+    assert broken.status[2].level == m.WARN and "recorder" in broken.status[2].message
     paused = m.diagnostics(STAMP, m.Health("sim", "detect", None, None, paused=True))
     assert paused.status[0].level == m.WARN and paused.status[1].level == m.STALE
 

@@ -232,6 +232,17 @@ class Bridge:
         self._sequence[topic] = seq
         pub.put(data, attachment=attachment(seq, time.time_ns(), self._gids[topic]))
 
+    def health(self) -> dict[str, Any]:
+        """The Zenoh link for the diagnostics: peers and routers connected, samples sent,
+        control queries answered and refused."""
+        peers = routers = 0
+        with contextlib.suppress(Exception):  # a closing session has none
+            info = self._session.info
+            peers, routers = len(info.peers_zid()), len(info.routers_zid())
+        return {"zenoh_peers": peers, "zenoh_routers": routers,
+                "zenoh_samples": sum(self._sequence.values()),
+                "control_queries": self.queries, "control_refused": self.refused}
+
     # ------------------------------------------------------------------ control
 
     def answer(self, payload: bytes | None) -> dict[str, Any]:

@@ -283,7 +283,9 @@ class Health:
 def diagnostics(ns: int, health: Health, namespace: str = "") -> Any:
     """Three statuses: ``harvester: state`` (state, attempt, counts; WARN while paused,
     ERROR in fault), ``harvester: arm`` (enabled, homed, e-stop, driver fault) and
-    ``harvester: link`` (the backend's link figures when it has any; the bridge's drops)."""
+    ``harvester: link`` (the outputs' figures: Zenoh peers and routers, samples, control
+    queries, messages recorded; and the joint states the tap dropped: WARN when any, or
+    when the recorder failed)."""
     prefix = f"harvester{('/' + namespace.strip('/')) if namespace.strip('/') else ''}"
     h = health
     if h.fault:
@@ -310,9 +312,14 @@ def diagnostics(ns: int, health: Health, namespace: str = "") -> Any:
     })
     link_values = dict(h.link or {})
     link_values["bridge_dropped"] = h.dropped
-    llevel = WARN if h.dropped else OK
-    link = _status(llevel, f"{prefix}: link", "ok" if not h.dropped else
-                   f"{h.dropped} messages dropped", h.backend, link_values)
+    recorder_failed = link_values.get("recorder_ok") is False
+    llevel = WARN if h.dropped or recorder_failed else OK
+    lmessage = "ok"
+    if h.dropped:
+        lmessage = f"{h.dropped} joint states dropped"
+    if recorder_failed:
+        lmessage = "the recorder failed" + ("" if not h.dropped else f"; {lmessage}")
+    link = _status(llevel, f"{prefix}: link", lmessage, h.backend, link_values)
     return _T[DIAGNOSTIC_ARRAY](header=header(ns, ""), status=[state, arm, link])
 
 

@@ -116,6 +116,9 @@ class RecorderProcess:
         self._broken = False
         self.messages = 0
 
+    def health(self) -> dict[str, Any]:
+        return {"recorded": self.messages, "recorder_ok": not self._broken}
+
     def write(self, topic: m.Topic, data: bytes, stamp_ns: int) -> None:
         if self._broken:
             return

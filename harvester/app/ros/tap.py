@@ -357,7 +357,12 @@ class Tap:
         if self._paused is not None:
             with contextlib.suppress(Exception):
                 paused = bool(self._paused())
-        health = replace(self._health, paused=paused, dropped=self.dropped, **self._arm_flags)
+        link: dict[str, Any] = {}
+        for out in self.outputs:  # each output's own link figures (Zenoh peers, ...)
+            with contextlib.suppress(Exception):
+                link.update(getattr(out, "health", dict)())
+        health = replace(self._health, paused=paused, dropped=self.dropped, link=link,
+                         **self._arm_flags)
         self._emit(m.DIAGNOSTICS, lambda: m.diagnostics(ns, health, self.ns), ns)
         self._next_diag = time.monotonic() + 1.0 / self.ros.diagnostics_rate_hz
 
