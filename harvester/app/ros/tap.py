@@ -197,7 +197,7 @@ class Tap:
 
     def on_finish(self, ctx: Any, final: str) -> None:
         try:
-            self._attempts(ctx)
+            self._attempts(ctx, ended=final)
             self._put(("state", self._stamp(), final, None, ctx.fault))
             self._put(("end_motion", self._stamp()))
             with contextlib.suppress(Exception):
@@ -217,13 +217,18 @@ class Tap:
         if self.wanted & {m.RGB, m.DEPTH, m.INFO}:
             self._put(("frame", self._stamp(), frame))
 
-    def _attempts(self, ctx: Any) -> None:
-        """Announce the attempt that ended; open the new one (its RoI, its cloud)."""
-        current = ctx.attempt
+    def _attempts(self, ctx: Any, ended: str | None = None) -> None:
+        """Announce the attempt that ended; open the new one (its RoI, its cloud).
+        ``ended``: the run is over (its final state), whatever ``ctx.attempt`` says."""
+        current = None if ended else ctx.attempt
         if self._open is not None and (current is None or current is not self._open[0]):
             attempt, run_id, target_info = self._open
             result = next((r for r in ctx.results if r.record_id == attempt.record_id), None)
-            self._put(("attempt", self._stamp(), _event(attempt, run_id, target_info, result)))
+            event = _event(attempt, run_id, target_info, result)
+            if result is None and ended == "fault":  # the fault ended it, not a stop
+                event.update(outcome="fault", failure_reason=ctx.fault_reason.value
+                             if ctx.fault_reason is not None else "fault")
+            self._put(("attempt", self._stamp(), event))
             self._open = None
         if current is not None and self._open is None:
             t = current.target
@@ -323,7 +328,8 @@ class Tap:
         elif kind == "attempt":
             event = item[2]
             self._health = replace(
-                self._health, attempts=self._health.attempts + (event["outcome"] != "interrupted"),
+                self._health,
+                attempts=self._health.attempts + (event["outcome"] in ("success", "failure")),
                 successes=self._health.successes + (event["outcome"] == "success"))
             self._emit(m.ATTEMPTS, lambda: m.attempt_event(event), ns)
         elif kind == "roi":
