@@ -98,3 +98,38 @@ def test_daemon_serves_its_commands_over_zenoh_and_records(tmp_path, monkeypatch
     assert counts["/joint_states"] > 10 and counts["/diagnostics"] >= 2
     assert counts["/roi_markers"] == 1 and counts["/path/planned"] >= 3
     assert not token_file.exists()  # the bridge removes its secret when it stops
+
+
+def test_an_attempt_a_fault_ends_still_gets_its_event(tmp_path, monkeypatch):
+    """An e-stop mid-attempt: the run ends in fault, and the attempt's event says so."""
+    import harvester.app.compose as app
+    from harvester.app.compose import run_harvest
+    from harvester.app.ros import messages as m
+    from harvester.app.ros.tap import Tap
+    from harvester.records import AttemptStore
+
+    def backend(config, **options):
+        return rig([Sphere(np.array([0.0, 0.40, 0.30]), 0.015)], config,
+                   estop_after=60).devices
+
+    monkeypatch.setattr(app, "load_backend", lambda name: backend)
+    config = config_from_mapping({"harvest": {"max_attempts": 1}})
+    got = []
+
+    class Out:
+        topics = frozenset({m.ATTEMPTS, m.DIAGNOSTICS})
+
+        def write(self, topic, data, stamp_ns):
+            got.append((topic, m.deserialize(data, topic.type)))
+
+        def close(self):
+            pass
+
+    with Tap([Out()], config.ros) as tap, AttemptStore(tmp_path / "h.db") as store:
+        summary = run_harvest(config, backend="fake", store=store, **tap.hooks())
+    assert summary["final_state"] == "fault"
+    events = [json.loads(msg.data) for topic, msg in got if topic == m.ATTEMPTS]
+    assert len(events) == 1 and events[0]["outcome"] == "failure"
+    assert events[0]["failure_reason"] == "emergency_stop"
+    states = [msg.status[0] for topic, msg in got if topic == m.DIAGNOSTICS]
+    assert states[-1].level == m.ERROR and "emergency" in states[-1].message
