@@ -370,3 +370,25 @@ def generate_scene(
             leaves.append(_leaf(rng, ids, plant, x, bench))
     return Scene(seed=int(seed), cultivar=prof.name, bench=bench, trusses=tuple(trusses),
                  berries=tuple(berries), leaves=tuple(leaves))
+
+
+def shifted(scene: Scene, dx: float) -> Scene:
+    """``scene`` moved by ``dx`` [m] along the row (``x``): every truss, berry and leaf,
+    not the bench (whose table is centred on the arm in every arm frame). The scene of a
+    row seen from an arm whose base is ``-dx`` along the row from the scene's origin."""
+
+    def move(p: Vec3) -> Vec3:
+        return (float(p[0] + dx), float(p[1]), float(p[2]))
+
+    def moves(ps: tuple[Vec3, ...]) -> tuple[Vec3, ...]:
+        return tuple(move(p) for p in ps)
+
+    return dataclasses.replace(
+        scene,
+        trusses=tuple(dataclasses.replace(t, support=moves(t.support), points=moves(t.points))
+                      for t in scene.trusses),
+        berries=tuple(dataclasses.replace(b, peduncle=moves(b.peduncle))
+                      for b in scene.berries),
+        leaves=tuple(dataclasses.replace(lf, base=move(lf.base), centre=move(lf.centre))
+                     for lf in scene.leaves),
+    )

@@ -46,6 +46,7 @@ class Grasping:
     _slot_age: list[float]
     wake: Callable[[int], None]
     _frames: np.ndarray | None  # World.berry_centres' bodies, None when loose_of changed
+    detach_listeners: list[Callable[[frozenset[int]], None]]
 
     #: m: a cut berry falling below this has dropped out of reach of the arm (whose tool
     #: works at z >= 0) to the ground; it leaves the simulation (there is no floor).
@@ -76,13 +77,47 @@ class Grasping:
         return out
 
     def detach(self, berry_ids: set[int] | tuple[int, ...]) -> set[int]:
-        """Cut ``berry_ids`` free of their peduncles; returns the ones newly detached."""
+        """Cut ``berry_ids`` free of their peduncles; returns the ones newly detached
+        (and tells the ``detach_listeners`` about them)."""
         new = set()
         for bid in sorted(berry_ids):
             if bid not in self.cut_ids:
                 self._release(bid)
                 self.cut_ids.add(bid)
                 new.add(bid)
+        if new:
+            for listener in self.detach_listeners:
+                listener(frozenset(new))
+        return new
+
+    def remove(self, berry_ids: set[int] | frozenset[int] | tuple[int, ...]) -> set[int]:
+        """Take ``berry_ids`` out of this world at once, as cut and gone: what another
+        arm cut in its own world of the same row (:mod:`sim_drivers.row`). The attached
+        berry leaves the collisions and (all but a stump) the chain's load, so its stump
+        springs back as after a cut here; the camera and the IR sensors no longer see it
+        (it is retired). No free body is used and no listener is told. Returns the ids
+        newly removed."""
+        m = self.model
+        new = set()
+        for bid in sorted(berry_ids):
+            if bid in self.cut_ids or bid not in self.berry_body:
+                continue
+            body = self.berry_body[bid]
+            bgeom = int(m.body_geomadr[body])
+            m.geom_contype[bgeom] = 0
+            m.geom_conaffinity[bgeom] = 0
+            scale = self.params.physics.stump_mass / max(float(m.body_mass[body]), 1e-9)
+            m.body_mass[body] = self.params.physics.stump_mass
+            m.body_inertia[body] = m.body_inertia[body] * min(scale, 1.0)
+            self.wake(body)
+            self.geom_berry[bgeom] = -1
+            self.cut_ids.add(bid)
+            self.retired.add(bid)
+            new.add(bid)
+        if new:
+            self._berry_lut = self.geom_berry.tolist()
+            self._frames = None
+            mujoco.mj_forward(m, self.data)
         return new
 
     def hold(self, berry_id: int) -> bool:

@@ -5,6 +5,7 @@ nothing), settling, the scene's state, and the gripper's contact log."""
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import mujoco
 import numpy as np
@@ -40,6 +41,9 @@ class World(Grasping):
         self.cut_ids: set[int] = set()
         # cut berries out of the simulation: delivered, dropped, or their free body reused
         self.retired: set[int] = set()
+        # called with the ids newly cut by this world's gripper (a row of several arms
+        # mirrors them into the other arms' worlds, see sim_drivers.row)
+        self.detach_listeners: list[Callable[[frozenset[int]], None]] = []
         self._geometry = g
         self._pivot_below_tool = g.pivot_below_tool
         # the mocap poses _place last wrote into mjData (see _written_mocap)
