@@ -20,6 +20,9 @@ from harvester.planning.separation import SeparationPlan
 from harvester.records import AttemptStore, FailureReason, Outcome
 from states.policies import Policy
 
+#: What a :attr:`Context.chooser` returns to have ``detect`` capture and choose again.
+AGAIN = "again"
+
 
 @dataclass
 class Attempt:
@@ -86,6 +89,11 @@ class Context:
     #: go, the daemon holds there while paused. It may raise ``StageAbort`` or
     #: ``StopRequested`` (``states.actions``); the motion then does not start.
     before_motion: Callable[[Context, np.ndarray], None] | None = None
+    #: Chooses the next target from ``detect``'s candidates instead of the lowest one (a
+    #: coordinator of several arms on one row, ``harvester.app.coordinator``): returns the
+    #: target, ``None`` (nothing left for this arm: the run finishes) or :data:`AGAIN`
+    #: (it has waited; ``detect`` looks again). ``None`` here: the lowest candidate.
+    chooser: Callable[[Context, list[Target]], Target | str | None] | None = None
 
     @classmethod
     def create(

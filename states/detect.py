@@ -52,9 +52,9 @@ def attempted(ctx: Context, target: Target) -> bool:
     return any(np.linalg.norm(target.centre - c) < radius for c in ctx.attempted)
 
 
-def run(ctx: Context) -> str:
-    if len(ctx.results) >= ctx.config.harvest.max_attempts:
-        return "finished"
+def find_candidates(ctx: Context) -> list[Target]:
+    """The ripe berries of a fresh frame that are reachable and not attempted yet (the
+    unreachable ones are marked as attempted)."""
     targets = locate(ctx)
     candidates = []
     for t in targets:
@@ -67,9 +67,33 @@ def run(ctx: Context) -> str:
             continue
         candidates.append(t)
     ctx.log.info("detected", berries=len(targets), candidates=len(candidates))
-    if not candidates:
+    return candidates
+
+
+def choose(ctx: Context) -> tuple[Target, list[Target]] | None:
+    """The next target and the candidates it came from, or ``None`` when none is left:
+    the lowest candidate, or what ``ctx.chooser`` says (it may wait and have this look
+    again)."""
+    while True:
+        candidates = find_candidates(ctx)
+        if ctx.chooser is None:
+            if not candidates:
+                return None
+            return min(candidates, key=lambda t: float(t.box.lo[2])), candidates
+        choice = ctx.chooser(ctx, candidates)
+        if choice is None:
+            return None
+        if not isinstance(choice, str):  # AGAIN: it waited, look again
+            return choice, candidates
+
+
+def run(ctx: Context) -> str:
+    if len(ctx.results) >= ctx.config.harvest.max_attempts:
         return "finished"
-    target = min(candidates, key=lambda t: float(t.box.lo[2]))
+    chosen = choose(ctx)
+    if chosen is None:
+        return "finished"
+    target, candidates = chosen
     ctx.candidates = candidates
     record = ctx.store.start_attempt(
         ctx.run_id,

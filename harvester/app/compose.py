@@ -121,16 +121,19 @@ def run_harvest(
     before_motion: Callable[[Context, np.ndarray], None] | None = None,
     on_start: Callable[[Context], None] | None = None,
     on_finish: Callable[[Context, str], None] | None = None,
+    devices: Devices | None = None,
 ) -> dict[str, Any]:
     """Harvest one plant section; the summary.
 
     The daemon and the debug mode hook in here: ``store`` is an open attempt database to
     use (and leave open) instead of opening ``db``; ``stop`` becomes the context's stop
     request; ``before_motion`` its motion hook; ``on_start(ctx)`` runs before the machine
-    and ``on_finish(ctx, final_state)`` after it, both with the devices still open."""
-    name = backend or config.backend.name
+    and ``on_finish(ctx, final_state)`` after it, both with the devices still open.
+    ``devices`` are devices built already (one arm of a simulated row of several,
+    :mod:`sim_drivers.row`): no backend is loaded and ``backend`` is not used."""
     log = get_logger("harvester.run")
-    devices = load_backend(name)(config, **(options or {}))
+    if devices is None:
+        devices = load_backend(backend or config.backend.name)(config, **(options or {}))
     pol = get_policy(policy)
     try:
         devices = with_calibration(config, devices)
