@@ -77,4 +77,29 @@ def show(seed: int, cultivar: str, out: Path) -> list[Path]:
     return paths
 
 
-__all__ = ["SimParams", "colour_map_depth", "show", "target_overlay", "write_png"]
+def show_row(seed: int, cultivar: str, out: Path, arms: int = 2) -> list[Path]:
+    """The row of ``arms`` arms (:mod:`sim_drivers.row`) of scene ``seed``/``cultivar``:
+    each arm's camera picture with its first target (``arm<k>-overlay.png``) and its
+    depth (``arm<k>-depth.png``), and ``overview.png``, a wide view of the whole row
+    from behind arm 0's base."""
+    from sim_drivers.row import RowLayout, SimRow
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    layout = RowLayout(arms=arms)
+    row = SimRow(seed, cultivar, layout, [Config()] * arms)
+    paths = []
+    for k, robot in enumerate(row.robots):
+        frame = robot.camera.capture()
+        paths.append(write_png(out / f"arm{k}-overlay.png", target_overlay(robot, frame)))
+        paths.append(write_png(out / f"arm{k}-depth.png", colour_map_depth(frame.depth)))
+    centre = (arms - 1) * layout.arm_spacing / 2
+    wide = dataclasses.replace(row.params, camera=CameraMount(position=(centre, -0.75, 0.30),
+                                                              pitch=math.radians(8.0)))
+    cfg = CameraConfig(fx=480.0, fy=480.0)
+    overview = SimCamera(row.robots[0].world, cfg, wide, seed=seed).render()
+    paths.append(write_png(out / "overview.png", overview["rgb"]))
+    return paths
+
+
+__all__ = ["SimParams", "colour_map_depth", "show", "show_row", "target_overlay", "write_png"]

@@ -41,7 +41,11 @@ def _evaluate(args: argparse.Namespace, config: Config) -> int:
     )
 
     if args.validate:
+        if args.arms != 1:
+            raise UsageError("--validate compares one arm with the field: it takes no --arms")
         return _validate(args, config)
+    if args.arms != 1:
+        return _evaluate_arms(args, config)
     cultivar = args.cultivar or "murano"
     out = output_dir(args.out) if args.out else None  # before hours of work, not after
     policies = args.policy or ["paper", "none"]
@@ -63,6 +67,35 @@ def _evaluate(args: argparse.Namespace, config: Config) -> int:
 
         page = write_evaluation(out, cultivar, seeds, figures, attempts, workers)
         print(f"results: {path}, chart: {chart}, page: {page}", file=sys.stderr)
+    return 0
+
+
+def _evaluate_arms(args: argparse.Namespace, config: Config) -> int:
+    """``--arms 2``: every scene's row with one arm and with two (same seeds); the
+    comparison on stdout, ``results.json`` in ``--out``."""
+    import json
+
+    from harvester.app.evaluation.arms import arms_json, format_arms, run_arms_evaluation
+    from harvester.app.progress import Progress
+
+    if args.policy and len(args.policy) > 1:
+        raise UsageError("--arms 2 runs one policy: give --policy once")
+    cultivar = args.cultivar or "murano"
+    policy = args.policy[0] if args.policy else "paper"
+    out = output_dir(args.out) if args.out else None
+    seeds = _seeds(args, EVALUATE_FIRST_SEED, EVALUATE_SCENES)
+    workers = min(args.workers or default_workers(), 2 * len(seeds))
+    print(f"evaluating one arm vs {args.arms} on {len(seeds)} {cultivar} rows (policy "
+          f"{policy}) with {workers} workers ...", file=sys.stderr, flush=True)
+    with Progress(2 * len(seeds), "evaluate", "rows") as bar:
+        runs = run_arms_evaluation(cultivar, seeds, policy, config, workers,
+                                   progress=lambda job, run: bar.update())
+    print(format_arms(cultivar, seeds, policy, runs))
+    if out is not None:
+        path = write_text(out / "results.json",
+                          json.dumps(arms_json(cultivar, seeds, policy, config, runs),
+                                     indent=1))
+        print(f"results: {path}", file=sys.stderr)
     return 0
 
 
@@ -189,4 +222,11 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
         "the paper did. Exit status 0 when murano/none is within its calibration "
         "tolerances, 1 when not. Takes no --cultivar or --policy",
     )
+    add_int(p, "--arms", lo=1, hi=2, default=1,
+            help="2: each scene's row (two arm bases 0.60 m apart on a longer bench, 7 "
+            "plants) harvested by one arm (from each base in turn) and by two arms at once "
+            "with the coordinator; reports picks per minute (picks / simulated section "
+            "time) for both, their ratio and the clearance violations (checked every "
+            "control cycle); one --policy (default paper). Default 1: the policies' "
+            "comparison")
     p.set_defaults(func=_evaluate)

@@ -10,9 +10,13 @@ from harvester.config import Config
 
 
 def _sim_show(args: argparse.Namespace, config: Config) -> int:
-    from sim_drivers.show import show
+    from sim_drivers.show import show, show_row
 
-    for path in show(args.seed, args.cultivar, output_dir(args.out)):
+    if args.arms > 1:
+        paths = show_row(args.seed, args.cultivar, output_dir(args.out), args.arms)
+    else:
+        paths = show(args.seed, args.cultivar, output_dir(args.out))
+    for path in paths:
         print(path)
     return 0
 
@@ -49,6 +53,9 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
     add_seed(p_show, help=None)
     add_cultivar(p_show, help=None)
     p_show.add_argument("--out", default="out/scene", help="output folder")
+    add_int(p_show, "--arms", lo=1, hi=2, default=1,
+            help="2: the two-arm bench (a longer row, arm bases 0.60 m apart): each arm's "
+            "camera picture and a wide view of the row")
     p_show.set_defaults(func=_sim_show)
     p_acc = sim_sub.add_parser(
         "accuracy", help="perception accuracy against the simulator's ground truth"

@@ -1,0 +1,136 @@
+"""Two arms on one row in simulation (issue #20, part 3): the row, its shared cuts, the
+lockstep of the arms' controllers, the clearance check, a short two-arm harvest, and the
+``--arms`` options of the command line."""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from harvester.app.cli import main
+from harvester.app.evaluation.arms import RowJob, run_row
+from harvester.config import Config
+from sim_drivers.row import Lockstep, RowLayout, SimRow, Track, clearance_report, row_scene
+from sim_drivers.scene import generate_scene, shifted
+from sim_drivers.version import describe, parameter_digest
+
+
+def test_shifted_scene_moves_everything_along_the_row_only() -> None:
+    scene = generate_scene(3, "murano")
+    moved = shifted(scene, 0.6)
+    for a, b in zip(scene.berries, moved.berries, strict=True):
+        assert np.allclose(np.array(b.peduncle) - np.array(a.peduncle), [0.6, 0.0, 0.0])
+    for a, b in zip(scene.leaves, moved.leaves, strict=True):
+        assert np.allclose(np.subtract(b.centre, a.centre), [0.6, 0.0, 0.0])
+    assert moved.bench == scene.bench and [b.id for b in moved.berries] == [
+        b.id for b in scene.berries]
+
+
+def test_the_row_is_longer_and_leaves_the_default_digest_alone() -> None:
+    layout = RowLayout()
+    scene = row_scene(5, "murano", layout)
+    assert len({t.plant for t in scene.trusses}) == 7  # 4 plants for one arm's section
+    xs = [b.centre[0] for b in scene.berries]
+    assert min(xs) < -0.2 and max(xs) > layout.arm_spacing + 0.2
+    assert describe()["digest"] == parameter_digest()  # the default, untouched
+    assert parameter_digest(layout.params()) != parameter_digest()
+
+
+def test_a_cut_in_one_arms_world_is_gone_from_the_others() -> None:
+    row = SimRow(5, "murano", RowLayout(), [Config(), Config()])
+    w0, w1 = (r.world for r in row.robots)
+    bid = row.scene.ripe_berries[0].id
+    assert w0.detach({bid}) == {bid}
+    assert bid in w1.cut_ids and bid in w1.retired
+    assert w1.remove({bid}) == set()  # already gone: nothing twice
+    geom = int(w1.model.body_geomadr[w1.berry_body[bid]])
+    assert w1.model.geom_contype[geom] == 0 and w1.model.geom_conaffinity[geom] == 0
+    assert bid not in w0.retired  # the cutting world keeps its own falling berry
+
+
+def test_lockstep_runs_one_thread_at_a_time_earliest_clock_first() -> None:
+    clocks = [0.0, 0.0]
+    order: list[tuple[int, float]] = []
+    lock = Lockstep([lambda: clocks[0], lambda: clocks[1]])
+
+    def job(k: int, step: float, n: int):
+        def run():
+            for _ in range(n):
+                order.append((k, clocks[k]))
+                clocks[k] += step
+                lock.step_done(k)
+            return k
+        return run
+
+    assert lock.run([job(0, 0.3, 4), job(1, 0.5, 3)]) == [0, 1]
+    times = [t for _, t in order]
+    assert times == sorted(times)  # every action happens in simulated-time order
+    assert order[:4] == [(0, 0.0), (1, 0.0), (0, 0.3), (1, 0.5)]
+
+
+def test_lockstep_hands_a_failure_to_the_caller() -> None:
+    lock = Lockstep([lambda: 0.0, lambda: 0.0])
+
+    def bad():
+        raise RuntimeError("arm 1 broke")
+
+    with pytest.raises(RuntimeError, match="arm 1 broke"):
+        lock.run([lambda: 1, bad])
+
+
+def test_clearance_report_counts_control_cycles_closer_than_the_clearance() -> None:
+    a, b = Track(), Track()
+    for t in np.arange(0.0, 1.0001, 0.1):
+        a.times.append(float(t))
+        a.tool.append((float(t) * 0.5, 0.45, 0.3))  # 0 -> 0.5
+        a.elbow.append((0.0, 0.3))
+        b.times.append(float(t))
+        b.tool.append((1.0 - float(t) * 0.3, 0.45, 0.3))  # 1.0 -> 0.7
+        b.elbow.append((1.0, 0.3))
+    # the gap 1.0 - 0.8 t is below 0.5 from t = 0.625 on: grid points 0.7, 0.8, 0.9, 1.0
+    rep = clearance_report([a, b], clearance=0.5, period=0.1)
+    assert (rep.cycles, rep.violations, rep.spells) == (11, 4, 1)
+    assert rep.min_row_distance == pytest.approx(0.2)
+    assert rep.min_elbow_distance == pytest.approx(1.0)
+    assert clearance_report([a], 0.5, 0.1).violations == 0
+
+
+def test_two_arms_harvest_a_short_row_both_pick_and_keep_the_clearance() -> None:
+    config = Config()
+    config = dataclasses.replace(config,
+                                 harvest=dataclasses.replace(config.harvest, max_attempts=3))
+    run = run_row(RowJob("malling_centenary", 8, "paper", 2, config))
+    assert run.clearance is not None
+    assert run.clearance["violations"] == 0
+    assert run.clearance["min_row_distance"] >= 0.25
+    assert run.clearance["cycles"] >= run.section_time_s * 250 - 1
+    assert all(p >= 1 for p in run.arm_picks)  # both arms pick
+    assert run.cut >= run.picks
+    assert run.section_time_s == pytest.approx(max(run.arm_times_s))
+
+
+@pytest.mark.parametrize("args, message", [
+    (["evaluate", "--arms", "3"], "--arms: expected an integer 1..2, got 3"),
+    (["evaluate", "--arms", "0"], "--arms: expected an integer 1..2, got 0"),
+    (["evaluate", "--arms", "2", "--validate"], "it takes no --arms"),
+    (["evaluate", "--arms", "2", "--policy", "paper", "--policy", "none"],
+     "give --policy once"),
+    (["sim", "show", "--arms", "5"], "--arms: expected an integer 1..2, got 5"),
+])
+def test_bad_arms_arguments_are_one_line_and_exit_2(capsys, args, message) -> None:
+    assert main(args) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0]
+    assert captured.out == ""
+
+
+def test_arms_not_a_number_is_argparse_exit_2() -> None:
+    proc = subprocess.run([sys.executable, "-m", "harvester.app.cli", "evaluate", "--arms",
+                           "two"], capture_output=True, text=True)
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert "--arms: invalid int value: 'two'" in proc.stderr
