@@ -134,3 +134,23 @@ def test_arms_not_a_number_is_argparse_exit_2() -> None:
                            "two"], capture_output=True, text=True)
     assert proc.returncode == 2 and proc.stdout == ""
     assert "--arms: invalid int value: 'two'" in proc.stderr
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_two_arms_over_zenoh_sessions_give_the_same_harvest_as_in_process() -> None:
+    pytest.importorskip("zenoh")
+    config = Config()
+    config = dataclasses.replace(config,
+                                 harvest=dataclasses.replace(config.harvest, max_attempts=2))
+    job = RowJob("malling_centenary", 8, "paper", 2, config)
+    here = run_row(job)
+    wire = run_row(dataclasses.replace(job, transport="zenoh", zenoh_port=_free_port()))
+    assert wire == here  # the same messages, the same deterministic harvest
+    assert wire.clearance["violations"] == 0

@@ -225,3 +225,34 @@ def test_rules_reject_nonsense() -> None:
         Rules(clearance=-1.0)
     with pytest.raises(ValueError):
         Rules(match_radius=0.0)
+
+
+def test_zenoh_transport_between_two_sessions_on_loopback() -> None:
+    zenoh = pytest.importorskip("zenoh")
+    import socket
+
+    from harvester.app.coordinator.transport import (
+        ZenohCoordinator,
+        ZenohTransport,
+        zenoh_config,
+    )
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    endpoint = f"tcp/127.0.0.1:{port}"
+    server = zenoh.open(zenoh_config(listen=endpoint))
+    arm = zenoh.open(zenoh_config(connect=endpoint))
+    try:
+        serving = ZenohCoordinator(server, Coordinator(RULES), prefix="test/row")
+        t = ZenohTransport(arm, prefix="test/row", timeout_s=5.0)
+        t.connect()
+        got = t.request(_ask(0, [-0.3, 0.1], -0.35, -0.35))
+        assert got == {"kind": "target", "index": 0, "handed_over": False, "move": False}
+        assert t.request({"kind": "nonsense"})["kind"] == "error"
+        serving.close()
+        with pytest.raises(TimeoutError):
+            ZenohTransport(arm, prefix="test/row", timeout_s=0.5).connect(timeout_s=1.0)
+    finally:
+        arm.close()
+        server.close()

@@ -19,6 +19,8 @@ Messages are JSON objects (what a transport carries):
   target (it starts the separation): its claim shrinks to the target and its punnet.
   Reply ``{"kind": "ok"}``.
 
+* ``{"kind": "ping"}``: changes nothing; reply ``{"kind": "ok"}``.
+
 Anything else is answered ``{"kind": "error", "message": ...}``.
 """
 
@@ -63,6 +65,8 @@ class Coordinator:
                     return self._leave(message)
                 if kind == "arrived":
                     return self._arrived(message)
+                if kind == "ping":
+                    return {"kind": "ok"}
                 return {"kind": "error", "message": f"unknown message kind {kind!r}"}
             except (KeyError, TypeError, ValueError, IndexError) as exc:
                 return {"kind": "error", "message": f"bad message: {exc!r}"}

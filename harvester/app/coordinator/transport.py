@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import json
+import time
 from typing import Any, Protocol
 
 from harvester.app.coordinator.service import Coordinator
@@ -83,11 +84,27 @@ class ZenohTransport:
         self.key = f"{prefix}/coordinator"
         self.timeout_s = timeout_s
 
+    def connect(self, timeout_s: float = 10.0) -> None:
+        """Wait until the coordinator answers (a ``ping``, which changes nothing: a session
+        just opened may not have found the coordinator's queryable yet)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                if self._ask({"kind": "ping"}, 0.5).get("kind") == "ok":
+                    return
+            except TimeoutError:
+                pass
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"no coordinator on {self.key} within {timeout_s} s")
+            time.sleep(0.05)
+
     def request(self, message: dict[str, Any]) -> dict[str, Any]:
+        return self._ask(message, self.timeout_s)
+
+    def _ask(self, message: dict[str, Any], timeout_s: float) -> dict[str, Any]:
         for reply in self.session.get(self.key, payload=json.dumps(message),
-                                      timeout=self.timeout_s):
+                                      timeout=timeout_s):
             if reply.ok is not None:
                 return json.loads(reply.ok.payload.to_string())
             raise ConnectionError(f"coordinator error: {reply.err.payload.to_string()}")
-        raise TimeoutError(f"no coordinator answered on {self.key} within "
-                           f"{self.timeout_s} s")
+        raise TimeoutError(f"no coordinator answered on {self.key} within {timeout_s} s")

@@ -22,10 +22,11 @@ row (:func:`sim_drivers.row.clearance_report`).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import sys
 import tempfile
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
@@ -63,6 +64,10 @@ class RowJob:
     config: Config
     clearance: float = CLEARANCE
     arm_spacing: float | None = None  # m (None: sim_drivers.row.ARM_SPACING)
+    #: "in_process", or "zenoh": the coordinator and every arm each on their own Zenoh
+    #: session, on loopback (``zenoh_port`` on 127.0.0.1), scouting off
+    transport: str = "in_process"
+    zenoh_port: int = 17447
 
 
 @dataclass(frozen=True)
@@ -98,8 +103,7 @@ def run_row(job: RowJob) -> RowRun:
     from harvester.app.coordinator.client import ArmClient
     from harvester.app.coordinator.core import Rules
     from harvester.app.coordinator.service import Coordinator
-    from harvester.app.coordinator.transport import InProcess
-    from sim_drivers.row import RowLayout, SimRow, clearance_report
+    from sim_drivers.row import RowLayout, SimRow
 
     layout = RowLayout(arms=2) if job.arm_spacing is None else RowLayout(2, job.arm_spacing)
     configs = arm_configs(job.config, layout.arms)
@@ -112,36 +116,11 @@ def run_row(job: RowJob) -> RowRun:
 
         coordinator = Coordinator(Rules(clearance=job.clearance),
                                   expect=range(layout.arms) if job.arms > 1 else ())
-        clients = [ArmClient(k, layout.base_x(k), InProcess(coordinator))
-                   for k in range(layout.arms)]
-
-        def arm_job(k: int) -> Callable[[], dict[str, Any]]:
-            client = clients[k]
-
-            def on_start(ctx: Any) -> None:
-                ctx.chooser = client
-
-            def on_finish(ctx: Any, final: str) -> None:
-                # out of the way (it may have stopped under a berry: an abort, its last
-                # attempt); one arm then moves on to the next base: it leaves this one
-                client.leave(ctx, move=final == "done", away=job.arms == 1)
-
-            return lambda: harvest(k, on_start=on_start, on_finish=on_finish,
-                                   on_enter=client.on_enter)
-
-        jobs = [arm_job(k) for k in range(layout.arms)]
-        if job.arms == 1:  # one arm, at each base in turn
-            summaries = [run() for run in jobs]
-            times = [r.time for r in row.robots]
-            section = sum(times)
-            clearance = None
-        else:
-            summaries = row.run_together(jobs)
-            times = [r.time for r in row.robots]
-            section = max(times)
-            period = 1.0 / job.config.motion.control_rate_hz
-            clearance = dataclasses.asdict(
-                clearance_report(row.tracks, job.clearance, period, until=section))
+        with _transports(job, coordinator, layout.arms) as transports:
+            clients = [ArmClient(k, layout.base_x(k), transports[k])
+                       for k in range(layout.arms)]
+            summaries, times, section, clearance = _harvest_row(
+                job, row, layout, clients, harvest)
     return RowRun(
         seed=job.seed, arms=job.arms,
         picks=sum(s["successes"] for s in summaries),
@@ -154,6 +133,76 @@ def run_row(job: RowJob) -> RowRun:
         hand_overs=sum(c.hand_overs for c in clients),
         waited_s=float(sum(c.waited_s for c in clients)),
     )
+
+
+@contextlib.contextmanager
+def _transports(job: RowJob, coordinator: Any, arms: int) -> Iterator[list[Any]]:
+    """One transport per arm to ``coordinator``: in this process, or over Zenoh sessions
+    on loopback (the coordinator's listening, each arm's connecting to it)."""
+    from harvester.app.coordinator.transport import (
+        InProcess,
+        ZenohCoordinator,
+        ZenohTransport,
+        zenoh_config,
+    )
+
+    if job.transport == "in_process":
+        yield [InProcess(coordinator) for _ in range(arms)]
+        return
+    if job.transport != "zenoh":
+        raise ValueError(f"unknown transport {job.transport!r}")
+    import zenoh
+
+    endpoint = f"tcp/127.0.0.1:{job.zenoh_port}"
+    with contextlib.ExitStack() as stack:
+        server = zenoh.open(zenoh_config(listen=endpoint))
+        stack.callback(server.close)
+        serving = ZenohCoordinator(server, coordinator)
+        stack.callback(serving.close)
+        sessions = []
+        for _ in range(arms):
+            session = zenoh.open(zenoh_config(connect=endpoint))
+            stack.callback(session.close)
+            sessions.append(session)
+        transports = [ZenohTransport(s) for s in sessions]
+        for t in transports:
+            t.connect()
+        yield transports
+
+
+def _harvest_row(job: RowJob, row: Any, layout: Any, clients: list[Any],
+                 harvest: Callable[..., dict[str, Any]]
+                 ) -> tuple[list[dict[str, Any]], list[float], float, dict[str, Any] | None]:
+    """The row's harvest (one arm at each base in turn, or all at once): the arms'
+    summaries, their times, the section's time and the clearance check."""
+    from sim_drivers.row import clearance_report
+
+    def arm_job(k: int) -> Callable[[], dict[str, Any]]:
+        client = clients[k]
+
+        def on_start(ctx: Any) -> None:
+            ctx.chooser = client
+
+        def on_finish(ctx: Any, final: str) -> None:
+            # out of the way (it may have stopped under a berry: an abort, its last
+            # attempt); one arm then moves on to the next base: it leaves this one
+            client.leave(ctx, move=final == "done", away=job.arms == 1)
+
+        return lambda: harvest(k, on_start=on_start, on_finish=on_finish,
+                               on_enter=client.on_enter)
+
+    jobs = [arm_job(k) for k in range(layout.arms)]
+    if job.arms == 1:  # one arm, at each base in turn
+        summaries = [run() for run in jobs]
+        times = [r.time for r in row.robots]
+        return summaries, times, sum(times), None
+    summaries = row.run_together(jobs)
+    times = [r.time for r in row.robots]
+    section = max(times)
+    period = 1.0 / job.config.motion.control_rate_hz
+    clearance = dataclasses.asdict(
+        clearance_report(row.tracks, job.clearance, period, until=section))
+    return summaries, times, section, clearance
 
 
 def _run_quiet(job: RowJob) -> RowRun:
