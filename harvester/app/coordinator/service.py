@@ -6,7 +6,8 @@ Messages are JSON objects (what a transport carries):
 * ``{"kind": "choose", "arm": k, "finished": null | true | false, "tool_x": x,
   "punnet_x": x, "candidates": [[x, y, z, low], ...]}``: arm ``k`` (its last attempt
   ended with ``finished``: picked or not; ``null`` if it had none since it last asked) is
-  idle with its tool at ``tool_x`` and can pick ``candidates`` (row frame, metres);
+  idle with its tool at ``tool_x`` and can pick ``candidates`` (row frame, metres;
+  ``[x, y, z, bottom of the box]``; an optional ``"time"`` is only logged);
   the reply is ``{"kind": "target", "index": i, "handed_over": bool, ...}`` (candidate
   ``i`` is its next target), ``{"kind": "wait", "move": bool, ...}`` (``move``: out of
   the way first) or ``{"kind": "done", ...}``;
