@@ -17,8 +17,8 @@ world; putting two in one world is a larger change than this part of issue #20):
 * **pushes are not shared**: a plant pushed or swung by one arm's gripper stays as it was
   in the other arms' worlds, and no camera sees the other arm's gripper. The coordinator
   keeps the arms' working points at least the clearance apart along the row (0.25 m by
-  default, much more than a push moves a neighbouring truss), which is what keeps this
-  approximation small; it is an approximation all the same;
+  default), which makes a push that reaches the other arm's berries unlikely; how much this
+  approximation changes has not been measured;
 * time is one clock: :class:`Lockstep` runs each arm's controller in its own thread, one
   thread at a time, always the arm that is furthest behind in simulated time, so both
   arms move concurrently in simulated time and every run is deterministic;
