@@ -154,3 +154,32 @@ def test_two_arms_over_zenoh_sessions_give_the_same_harvest_as_in_process() -> N
     wire = run_row(dataclasses.replace(job, transport="zenoh", zenoh_port=_free_port()))
     assert wire == here  # the same messages, the same deterministic harvest
     assert wire.clearance["violations"] == 0
+
+
+def test_evaluate_arms_2_prints_the_comparison_and_writes_results_json(tmp_path, capsys):
+    import json
+
+    cfg = tmp_path / "short.toml"
+    cfg.write_text("[harvest]\nmax_attempts = 2\n")
+    out = tmp_path / "out"
+    assert main(["--config", str(cfg), "evaluate", "--arms", "2", "--scenes", "1",
+                 "--first-seed", "8", "--cultivar", "malling_centenary", "--workers", "1",
+                 "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "One arm vs two on 1 seeded malling_centenary rows (seeds 8..8" in text
+    assert "two arms / one arm:" in text and "clearance violations: 0 in" in text
+    data = json.loads((out / "results.json").read_text())
+    assert data["kind"] == "arms" and data["seeds"] == [8]
+    assert data["simulator"]["digest"] == describe()["digest"]
+    assert data["simulator"]["row_digest"] == parameter_digest(RowLayout().params())
+    f = data["figures"]
+    assert f["clearance_violations"] == 0 and f["control_cycles_checked"] > 0
+    one, two = f["arms1"], f["arms2"]
+    assert one["picks_per_minute"] == pytest.approx(60 * one["picks"] / one["section_time_s"])
+    if one["picks"]:
+        assert f["ratio"] == pytest.approx(two["picks_per_minute"] / one["picks_per_minute"])
+    else:
+        assert f["ratio"] is None
+    assert f["time_ratio"] == pytest.approx(one["section_time_s"] / two["section_time_s"])
+    assert [r["arms"] for r in data["rows"]["1"]] == [1]
+    assert data["rows"]["2"][0]["clearance"]["violations"] == 0

@@ -271,6 +271,9 @@ def figures(runs: dict[int, list[RowRun]]) -> dict[str, Any]:
     one, both = out.get("arms1"), out.get("arms2")
     out["ratio"] = (both["picks_per_minute"] / one["picks_per_minute"]
                     if one and both and one["picks_per_minute"] > 0 else None)
+    # how much less time the same rows take with two arms (one arm's time / two arms')
+    out["time_ratio"] = (one["section_time_s"] / both["section_time_s"]
+                         if one and both and both["section_time_s"] > 0 else None)
     return out
 
 
@@ -310,7 +313,10 @@ def format_arms(cultivar: str, seeds: Sequence[int], policy: str,
         f"two arms: {two['picks']} picks / {two['attempts']} attempts in "
         f"{two['section_time_s']:.1f} s: {two['picks_per_minute']:.2f} picks per minute "
         f"({two['hand_overs']} hand-overs, {two['waited_s']:.0f} s waited)",
-        f"two arms / one arm: {ratio}; clearance violations: {f['clearance_violations']} in "
+        f"two arms / one arm: {ratio} picks per minute"
+        + ("" if f["time_ratio"] is None
+           else f" (one arm's time / two arms': {f['time_ratio']:.2f})")
+        + f"; clearance violations: {f['clearance_violations']} in "
         f"{f['control_cycles_checked']} control cycles",
     ]
     return "\n".join(lines)
