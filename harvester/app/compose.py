@@ -122,6 +122,7 @@ def run_harvest(
     on_start: Callable[[Context], None] | None = None,
     on_finish: Callable[[Context, str], None] | None = None,
     on_cycle: Callable[[Context, Any], None] | None = None,
+    devices: Devices | None = None,
 ) -> dict[str, Any]:
     """Harvest one plant section; the summary.
 
@@ -130,10 +131,12 @@ def run_harvest(
     request; ``before_motion`` its motion hook; ``on_start(ctx)`` runs before the machine
     and ``on_finish(ctx, final_state)`` after it, both with the devices still open;
     ``on_cycle(ctx, cycle_info)`` runs every control cycle of every motion (the context's
-    ``on_cycle``: quick, and never raising)."""
-    name = backend or config.backend.name
+    ``on_cycle``: quick, and never raising). ``devices`` are devices built already (one
+    arm of a simulated row of several, :mod:`sim_drivers.row`): no backend is loaded and
+    ``backend`` is not used."""
     log = get_logger("harvester.run")
-    devices = load_backend(name)(config, **(options or {}))
+    if devices is None:
+        devices = load_backend(backend or config.backend.name)(config, **(options or {}))
     pol = get_policy(policy)
     try:
         devices = with_calibration(config, devices)
