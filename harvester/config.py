@@ -496,6 +496,70 @@ class RosConfig:
                              "ros.allow_remote = true to listen on a network")
 
 
+def _endpoint_problem(endpoint: str) -> str | None:
+    """Why ``endpoint`` is not a Zenoh endpoint ``proto/host:port`` (``None``: it is)."""
+    proto, _, addr = endpoint.partition("/")
+    if proto not in ("tcp", "udp", "tls", "quic") or ":" not in addr:
+        return f"expected an endpoint like tcp/127.0.0.1:7449 (got {endpoint!r})"
+    return None
+
+
+#: The coordinator's default clearance [m] (``harvester.app.coordinator.core.Rules``'s;
+#: a test keeps the two equal: this layer may not import the app's).
+DEFAULT_CLEARANCE_M = 0.25
+
+
+@dataclass(frozen=True)
+class CoordinatorConfig:
+    """Two arms over one row (issue #20, part 3): this daemon as one arm asking a
+    ``harvester coordinator`` for its targets over Zenoh, and that coordinator's own
+    settings; see ``harvester/app/coordinator/``."""
+
+    enabled: bool = _field(
+        False, "harvester daemon asks the coordinator at endpoint for every target"
+    )
+    arm: int = _field(0, "this arm's index on the row (0, 1, ...; unique per arm)", ge=0,
+                      le=63)
+    base_x: float = _field(
+        0.0, "this arm's base along the row in the shared row frame (arm 0's arm frame: "
+        "0 for arm 0, e.g. 0.6 for arm 1)", unit="m", ge=-100.0, le=100.0,
+    )
+    endpoint: str = _field(
+        "tcp/127.0.0.1:7449",
+        "Zenoh endpoint of the coordinator: it listens there, every arm connects to it; "
+        "loopback unless allow_remote",
+    )
+    allow_remote: bool = _field(
+        False, "allow an endpoint that is not a loopback address (arms on other machines)"
+    )
+    clearance_m: float = _field(
+        DEFAULT_CLEARANCE_M, "harvester coordinator: the least distance along the row "
+        "between two arms' working intervals", unit="m", ge=0.0, le=10.0,
+    )
+    prefix: str = _field(
+        "harvester/row", "Zenoh key prefix of the coordinator (its key: <prefix>/coordinator)"
+    )
+    wait_s: float = _field(
+        0.5, "an arm told to wait looks again after this long", unit="s", gt=0.0, le=60.0
+    )
+    max_wait_s: float = _field(
+        120.0, "an arm waits at most this long in all in one section, then ends it",
+        unit="s", gt=0.0, le=86400.0,
+    )
+
+    def _cross_check(self) -> Iterator[tuple[str, str]]:
+        problem = _endpoint_problem(self.endpoint)
+        if problem:
+            yield "endpoint", problem
+        elif not self.allow_remote and not _is_loopback_endpoint(self.endpoint):
+            yield "endpoint", (f"{self.endpoint!r} is not a loopback address; set "
+                               "coordinator.allow_remote = true to use a network")
+        chunks = self.prefix.split("/")
+        if not self.prefix or any(not c or set(c) & set("*$?#") for c in chunks):
+            yield "prefix", ("expected a Zenoh key prefix of non-empty chunks without "
+                             f"wildcards, e.g. harvester/row (got {self.prefix!r})")
+
+
 @dataclass(frozen=True)
 class Config:
     """The whole effective configuration."""
@@ -513,6 +577,7 @@ class Config:
     serial: SerialConfig = field(default_factory=SerialConfig)
     logging: LoggingConfig = field(default_factory=LoggingConfig)
     ros: RosConfig = field(default_factory=RosConfig)
+    coordinator: CoordinatorConfig = field(default_factory=CoordinatorConfig)
 
 
 # --------------------------------------------------------------------------------------

@@ -33,11 +33,12 @@ def _command_modules() -> list:
         run,
         sim,
     )
+    from harvester.app.coordinator import command as coordinator
     from harvester.app.daemon import service
     from harvester.app.ros import recorder
 
-    return [config_cmd, plan, run, sim, evaluate, diagram, service, debug, report, plot,
-            calibrate, detector, recorder]
+    return [config_cmd, plan, run, sim, evaluate, diagram, service, coordinator, debug,
+            report, plot, calibrate, detector, recorder]
 
 
 def build_parser() -> argparse.ArgumentParser:

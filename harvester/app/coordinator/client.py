@@ -28,11 +28,15 @@ AT_PUNNET = 0.01
 
 class ArmClient:
     """Arm ``arm`` (base ``base_x`` [m] along the row) asking the coordinator through
-    ``transport``; waits ``wait_s`` [s] between looks, at most ``max_wait_s`` in all."""
+    ``transport``; waits ``wait_s`` [s] between looks, at most ``max_wait_s`` in all.
+    ``section``: which section of the row this is (the daemon's section index, sent with
+    ``choose`` and ``leave``: the coordinator starts a fresh section when the arms move
+    on); ``None`` sends none (one section, as in ``harvester evaluate --arms 2``)."""
 
     def __init__(self, arm: int, base_x: float, transport: Transport, wait_s: float = 0.5,
-                 max_wait_s: float = 120.0) -> None:
+                 max_wait_s: float = 120.0, section: int | None = None) -> None:
         self.arm = arm
+        self.section = section
         self.base_x = float(base_x)
         self.transport = transport
         self.wait_s = wait_s
@@ -67,6 +71,8 @@ class ArmClient:
             "candidates": [[float(t.centre[0]) + self.base_x, float(t.centre[1]),
                             float(t.centre[2]), float(t.box.lo[2])] for t in candidates],
         }
+        if self.section is not None:
+            msg["section"] = self.section
         reply = self.transport.request(msg)
         kind = reply.get("kind")
         if kind == "target":
@@ -100,6 +106,9 @@ class ArmClient:
         ``away``: it leaves the row)."""
         if move:
             self._out_of_the_way(ctx)
-        self.transport.request({"kind": "leave", "arm": self.arm,
-                                "finished": self._finished(ctx), "tool_x": self._tool_x(ctx),
-                                "away": away})
+        msg: dict[str, Any] = {"kind": "leave", "arm": self.arm,
+                               "finished": self._finished(ctx), "tool_x": self._tool_x(ctx),
+                               "away": away}
+        if self.section is not None:
+            msg["section"] = self.section
+        self.transport.request(msg)

@@ -22,6 +22,14 @@ Messages are JSON objects (what a transport carries):
 
 * ``{"kind": "ping"}``: changes nothing; reply ``{"kind": "ok"}``.
 
+Sections. ``choose`` and ``leave`` may carry ``"section": n`` (an arm daemon's section
+index). The first one seen is the current section; a ``choose`` for another section is
+answered ``wait`` until every arm the coordinator knows of (the expected ones, and any
+other that told it something) has left the current one ``away``; then the coordinator
+starts afresh on that section (nothing picked, claimed or aborted). A ``leave`` for a
+section other than the current one changes nothing. Messages without ``"section"`` are all
+one section (``harvester evaluate --arms 2``).
+
 Anything else is answered ``{"kind": "error", "message": ...}``.
 """
 
@@ -45,6 +53,9 @@ class Coordinator:
         #: can pick (or left), so the first arm to ask does not take the other's share.
         self.expect = set(expect)
         self.section = core.Section()
+        #: The current section's id (``None``: none seen yet) and the arms gone from it.
+        self.section_id: Any = None
+        self.gone: set[int] = set()
         self.counts: Counter[str] = Counter()  # targets, hand-overs, waits, dones
         #: Every message and its reply, in order (kept only with ``trace=True``).
         self.trace: list[tuple[dict[str, Any], dict[str, Any]]] | None = [] if trace else None
@@ -76,9 +87,29 @@ class Coordinator:
         if finished is not None:
             self.section = core.finish(self.section, arm, bool(finished))
 
+    def _next_section(self, arm: int, section: Any) -> bool:
+        """Whether arm ``arm``'s message for ``section`` may go on (a fresh section is
+        started when every other known arm has left the current one)."""
+        if section is None or section == self.section_id:
+            return True
+        if self.section_id is None:
+            self.section_id = section
+            return True
+        known = self.expect | set(self.section.detections) | set(self.section.working) \
+            | set(self.section.parked)
+        if known - self.gone - {arm}:
+            return False
+        self.section, self.section_id, self.gone = core.Section(), section, set()
+        self.counts["sections"] += 1
+        return True
+
     def _choose(self, m: dict[str, Any]) -> dict[str, Any]:
         arm = int(m["arm"])
         tool_x = float(m["tool_x"])
+        if not self._next_section(arm, m.get("section")):
+            self.counts["waits"] += 1  # the other arms are still on the last section
+            return {"kind": core.WAIT, "index": None, "handed_over": False, "move": False}
+        self.gone.discard(arm)  # back on the row
         self._ended(arm, m.get("finished"))
         if arm in self.section.working:  # it asks again without having finished: give up
             self.section = core.finish(self.section, arm, False)
@@ -108,6 +139,13 @@ class Coordinator:
 
     def _leave(self, m: dict[str, Any]) -> dict[str, Any]:
         arm = int(m["arm"])
+        section = m.get("section")
+        if section is not None and self.section_id is not None and section != self.section_id:
+            return {"kind": "ok"}  # an arm behind (or ahead): nothing of this section
+        if section is not None and self.section_id is None:
+            self.section_id = section
+        if m.get("away"):
+            self.gone.add(arm)
         self._ended(arm, m.get("finished"))
         self.section = core.finish(self.section, arm, False)
         if m.get("away"):  # the arm left the row (one arm moved to its next base)

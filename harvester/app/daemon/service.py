@@ -115,6 +115,7 @@ class Daemon:
         notifier: Notifier | None = None,
         log_stream: IO[str] | None = None,
         tap: Any = None,
+        link: Any = None,
     ) -> None:
         self.config = config
         self.platform = platform
@@ -129,6 +130,11 @@ class Daemon:
         #: The ROS tap (``--ros``, ``--record``; :mod:`harvester.app.ros.tap`): its hooks
         #: run before the daemon's own in every section.
         self.tap = tap
+        #: The link to the row's coordinator (``[coordinator] enabled``;
+        #: :class:`~harvester.app.coordinator.command.ArmLink`, opened): every target of
+        #: a section is the coordinator's choice; no section is harvested while it does
+        #: not answer.
+        self.link = link
 
         self.stop = threading.Event()  # the stop request, shared with every run's context
         self._running = threading.Event()  # cleared while paused
@@ -241,12 +247,26 @@ class Daemon:
                 if not self.stop.is_set():
                     self.log.info("row_finished", **self._counts())
                 break
+            if self.link is not None and not self._wait_for_coordinator():
+                break
             summary = self._harvest(section, store)
             if summary["final_state"] == "fault":
                 self.log.error("section_fault", section=section.index, fault=summary.get("fault"))
                 if not self._wait_for_reset(summary.get("fault")):
                     break
         return 0
+
+    def _wait_for_coordinator(self) -> bool:
+        """Before each section: wait (harvesting nothing, one error logged) until the
+        coordinator answers; False when a stop came first."""
+        self._set(phase="waiting for the coordinator")
+        self.notifier.status("waiting for the coordinator")
+        self._waiting = True  # a sign of life for the watchdog, as the platform's wait
+        try:
+            return self.link.wait_until_reachable(self.stop)
+        finally:
+            self._waiting = False
+            self._beat = time.monotonic()
 
     def _wait_for_reset(self, fault: str | None) -> bool:
         """After a fault (an e-stop, a driver fault) nothing moves until an operator's
@@ -285,7 +305,7 @@ class Daemon:
             store=store,
             options=dict(section.options),
             stop=self.stop,
-            **self._hooks(),
+            **self._hooks(section),
         )
         # A section's devices (the simulator's physics and camera scene, say) hang in
         # reference cycles; collect them now rather than when the allocation counters say
@@ -311,17 +331,24 @@ class Daemon:
 
     # ------------------------------------------------------------------ hooks
 
-    def _hooks(self) -> dict[str, Any]:
+    def _hooks(self, section: Section | None = None) -> dict[str, Any]:
         """``run_harvest``'s hooks: the tap's (when there is one) first, then ours; the
-        tap's ``on_start`` after the homing, its ``on_finish`` before the park."""
+        tap's ``on_start`` after the homing, its ``on_finish`` before the park. With a
+        coordinator, its chooser is installed after the homing, it hears of each arrival
+        at a target after our state hook (a pause holds first), and of the section's end
+        before the park."""
         from harvester.app.ros.session import chain
 
         t = self.tap.hooks() if self.tap is not None else {}
+        c: dict[str, Any] = {}
+        if self.link is not None:
+            c = self.link.hooks(self.config.coordinator,
+                                0 if section is None else section.index, self.stop)
         return {
-            "on_enter": chain(t.get("on_enter"), self._on_enter),
+            "on_enter": chain(t.get("on_enter"), self._on_enter, c.get("on_enter")),
             "before_motion": chain(t.get("before_motion"), self._before_motion),
-            "on_start": chain(self._on_start, t.get("on_start")),
-            "on_finish": chain(t.get("on_finish"), self._on_finish),
+            "on_start": chain(self._on_start, t.get("on_start"), c.get("on_start")),
+            "on_finish": chain(t.get("on_finish"), c.get("on_finish"), self._on_finish),
             "on_cycle": t.get("on_cycle"),
         }
 
@@ -661,6 +688,15 @@ def add_subcommands(sub: Any) -> None:
     from harvester.app.ros.session import add_options
 
     add_options(p)
+    p.add_argument("--coordinator", metavar="ENDPOINT",
+                   help="be one arm of a row: ask the harvester coordinator at this Zenoh "
+                        "endpoint for every target (sets coordinator.enabled and .endpoint)")
+    from harvester.app.cli.options import add_int
+
+    add_int(p, "--arm", lo=0, hi=63, default=None,
+            help="this arm's index on the row (coordinator.arm)")
+    p.add_argument("--base-x", type=float, default=None, metavar="M",
+                   help="this arm's base along the row, m (coordinator.base_x)")
     p.set_defaults(func=_daemon_command)
 
     c = sub.add_parser("control", help="send a command to a running daemon")
@@ -681,6 +717,12 @@ def _daemon_command(args: Any, config: Config) -> int:
         raise UsageError(f"--sections: must be >= 0 (got {args.sections})")
     if args.travel_s < 0:
         raise UsageError(f"--travel-s: must be >= 0 (got {args.travel_s})")
+    from harvester.app.coordinator.command import ArmLink, with_overrides
+
+    config = with_overrides(config, {"endpoint": "--coordinator", "arm": "--arm",
+                                     "base_x": "--base-x"}, endpoint=args.coordinator,
+                            enabled=True if args.coordinator else None, arm=args.arm,
+                            base_x=args.base_x)
     backend = args.backend or config.backend.name
     platform: Platform
     make_platform = load_backend(backend).platform  # the backend's own, or the operator
@@ -700,6 +742,8 @@ def _daemon_command(args: Any, config: Config) -> int:
         control_path=control,
         start_paused=args.start_paused,
     )
+    if config.coordinator.enabled:  # a session that opens even when nobody answers yet
+        daemon.link = ArmLink(config.coordinator).open()
     from harvester.app.ros.session import build_tap, token_path
 
     # the Zenoh control queryable serves the socket's commands, under the same rule: the
@@ -712,6 +756,8 @@ def _daemon_command(args: Any, config: Config) -> int:
     finally:
         if daemon.tap is not None:
             daemon.tap.close()
+        if daemon.link is not None:
+            daemon.link.close()
 
 
 def _control_command(args: Any, config: Config) -> int:
