@@ -367,3 +367,42 @@ def test_sigterm_while_waiting_for_the_coordinator_exits_0(tmp_path, processes):
     assert d.wait(30) == 0, d.other[-10:]
     assert "section_started" not in d.names()
     assert d.event("daemon_stopped")["exit_code"] == 0
+
+
+@pytest.mark.slow
+def test_two_arm_daemons_and_a_coordinator_process_harvest_sections_in_step(
+        tmp_path, processes):
+    pytest.importorskip("zenoh")
+    endpoint = f"tcp/127.0.0.1:{_port()}"
+    robot = tmp_path / "robot.toml"  # the coordinator's own file: the arms' prefix
+    robot.write_text('[coordinator]\nprefix = "test/row"\n')
+    coord = processes("--log-level", "debug", "--config", str(robot), "coordinator",
+                      "--arms", "2", "--endpoint", endpoint)
+    assert coord.event("coordinator_started")["key"] == "test/row/coordinator"
+    arms = []
+    for k, base_x in enumerate((0.0, 0.6)):
+        cfg = tmp_path / f"arm{k}.toml"
+        toml = ARM_TOML.format(arm=k, base_x=base_x, endpoint=endpoint)
+        if k == 0:  # arm 0's punnet and park place on its left (as evaluate --arms 2)
+            toml = toml.replace("max_attempts = 1\n", "max_attempts = 1\n"
+                                "punnet = [-0.35, 0.05, 0.10]\n")
+            toml += "[arm]\nhome = [2.0, 1.2, 0.05]\n"
+        cfg.write_text(toml)
+        arms.append(processes("--config", str(cfg), "daemon", "--db", str(tmp_path / f"{k}.db"),
+                              "--no-control", "--sections", "2", "--seed", str(1 + k)))
+    for d in arms:
+        assert d.wait(240) == 0, d.other[-10:]
+        assert d.names().count("section_finished") == 2
+        assert d.event("daemon_stopped")["exit_code"] == 0
+    coord.proc.send_signal(signal.SIGTERM)
+    assert coord.wait(30) == 0
+    assert coord.event("coordinator_stopped")["sections"] == 1
+    log = [e for e in coord.events if e.get("event") in ("coordinator_assigned",
+                                                         "coordinator_arm_left")]
+    left0 = [i for i, e in enumerate(log) if e["event"] == "coordinator_arm_left"
+             and e["section"] == 0 and e["away"]]
+    assert sorted(log[i]["arm"] for i in left0) == [0, 1]
+    # nothing of section 1 was given before both arms had left section 0
+    assert all(i > max(left0) for i, e in enumerate(log) if e["section"] == 1)
+    assert any(e["event"] == "coordinator_assigned" for e in log)
+

@@ -219,13 +219,14 @@ class ArmLink:
             return True
         return False
 
-    def hooks(self, config: CoordinatorConfig, section: int, stop: threading.Event
-              ) -> dict[str, Any]:
+    def hooks(self, config: CoordinatorConfig, section: int, stop: threading.Event,
+              alive: Any = None) -> dict[str, Any]:
         """``run_harvest`` hooks for one section: ``on_start`` installs the chooser (a
         stop, or a coordinator that stops answering, ends the section's choosing: no
-        target without the coordinator), ``on_enter`` tells it when the arm is at its
-        target, ``on_finish`` tells it the arm leaves the section (out of the way first
-        unless it ended in a fault)."""
+        target without the coordinator; ``alive()`` is called at each look, a sign of
+        life for the watchdog while the arm waits), ``on_enter`` tells it when the arm is
+        at its target, ``on_finish`` tells it the arm leaves the section (out of the way
+        first unless it ended in a fault)."""
         from harvester.app.coordinator.client import ArmClient
 
         client = ArmClient(config.arm, config.base_x, self.transport, wait_s=config.wait_s,
@@ -240,6 +241,8 @@ class ArmLink:
         def chooser(ctx: Any, candidates: list[Any]) -> Any:
             if stop.is_set() or self.lost:
                 return None
+            if alive is not None:
+                alive()
             try:
                 return client(ctx, candidates)
             except errors as exc:

@@ -343,7 +343,8 @@ class Daemon:
         c: dict[str, Any] = {}
         if self.link is not None:
             c = self.link.hooks(self.config.coordinator,
-                                0 if section is None else section.index, self.stop)
+                                0 if section is None else section.index, self.stop,
+                                alive=self._alive)
         return {
             "on_enter": chain(t.get("on_enter"), self._on_enter, c.get("on_enter")),
             "before_motion": chain(t.get("before_motion"), self._before_motion),
@@ -351,6 +352,10 @@ class Daemon:
             "on_finish": chain(t.get("on_finish"), c.get("on_finish"), self._on_finish),
             "on_cycle": t.get("on_cycle"),
         }
+
+    def _alive(self) -> None:
+        """A sign of life for the watchdog (an arm waiting for the coordinator's word)."""
+        self._beat = time.monotonic()
 
     def _on_start(self, ctx: Any) -> None:
         """Home the arm before any other motion of this process (after a crash, the arm
