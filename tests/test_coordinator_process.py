@@ -406,3 +406,45 @@ def test_two_arm_daemons_and_a_coordinator_process_harvest_sections_in_step(
     assert all(i > max(left0) for i, e in enumerate(log) if e["section"] == 1)
     assert any(e["event"] == "coordinator_assigned" for e in log)
 
+
+
+def test_a_coordinator_that_stops_answering_ends_the_sections_choosing():
+    import types
+
+    import numpy as np
+    import structlog
+
+    from harvester.app.coordinator.command import ArmLink
+
+    class Gone:
+        asked = 0
+
+        def request(self, message):
+            Gone.asked += 1
+            raise TimeoutError("no coordinator answered on test/row/coordinator within 5 s")
+
+    cc = Config().coordinator
+    link = ArmLink(cc)
+    link.transport = Gone()
+    stop = threading.Event()
+    beats = []
+    hooks = link.hooks(cc, 0, stop, alive=lambda: beats.append(1))
+    ctx = types.SimpleNamespace(
+        chooser=None, results=[], config=Config(), log=structlog.get_logger(),
+        devices=types.SimpleNamespace(clock=lambda: 0.0),
+        tool_point=lambda: np.array([0.0, 0.3, 0.2]))
+    hooks["on_start"](ctx)
+    target = types.SimpleNamespace(centre=np.array([0.0, 0.4, 0.3]),
+                                   box=types.SimpleNamespace(lo=np.array([0, 0, 0.28])))
+    assert ctx.chooser(ctx, [target]) is None  # no target without the coordinator
+    assert link.lost and Gone.asked == 1 and beats == [1]
+    assert ctx.chooser(ctx, [target]) is None and Gone.asked == 1  # not asked again
+    hooks["on_enter"]("separate.drag", ctx)
+    hooks["on_finish"](ctx, "done")
+    assert Gone.asked == 1
+    # a stop ends the choosing too, without asking
+    link.lost = False
+    hooks = link.hooks(cc, 1, stop)
+    hooks["on_start"](ctx)
+    stop.set()
+    assert ctx.chooser(ctx, [target]) is None and Gone.asked == 1
