@@ -25,6 +25,7 @@ pytest.importorskip("mcap")
 
 from rosbags.typesys import Stores, get_typestore  # noqa: E402
 
+from harvester.app.zenoh_peer import peer_config  # noqa: E402
 from harvester.config import config_from_mapping  # noqa: E402
 
 STORE = get_typestore(Stores.ROS2_JAZZY)
@@ -49,12 +50,7 @@ class Listener:
     """The second session: every sample of domain 0, and control queries."""
 
     def __init__(self, endpoint: str) -> None:
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"peer"')
-        conf.insert_json5("listen/endpoints", "[]")
-        conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        conf.insert_json5("scouting/gossip/enabled", "false")
+        conf = peer_config(connect=[endpoint])
         self.session = zenoh.open(conf)
         self.lock = threading.Lock()
         self.samples: list[tuple[str, bytes, bytes | None]] = []

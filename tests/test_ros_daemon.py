@@ -19,6 +19,7 @@ pytest.importorskip("rosbags")
 
 from fakes.cycle import Sphere, rig  # noqa: E402
 
+from harvester.app.zenoh_peer import peer_config  # noqa: E402
 from harvester.config import config_from_mapping  # noqa: E402
 
 
@@ -53,12 +54,7 @@ def test_daemon_serves_its_commands_over_zenoh_and_records(tmp_path, monkeypatch
     bridge = Bridge(config.ros, d.command, token_file).open()
     d.tap = Tap([Recorder(rec), bridge], config.ros, paused=lambda: not d.running).start()
 
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("listen/endpoints", "[]")
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("scouting/gossip/enabled", "false")
+    conf = peer_config(connect=[endpoint])
     session = zenoh.open(conf)
 
     def ask(cmd: str, token: str | None) -> dict:

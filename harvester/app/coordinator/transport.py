@@ -39,16 +39,11 @@ class InProcess:
 def zenoh_config(listen: str | None = None, connect: str | None = None) -> Any:
     """A Zenoh peer configuration on loopback only, with multicast and gossip scouting
     off: it listens on ``listen`` and/or connects to ``connect`` (endpoints such as
-    ``tcp/127.0.0.1:7447``) and finds nothing else."""
-    import zenoh
+    ``tcp/127.0.0.1:7447``) and finds nothing else
+    (:func:`harvester.app.zenoh_peer.peer_config`)."""
+    from harvester.app.zenoh_peer import peer_config
 
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps("peer"))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("scouting/gossip/enabled", "false")
-    conf.insert_json5("listen/endpoints", json.dumps([listen] if listen else []))
-    conf.insert_json5("connect/endpoints", json.dumps([connect] if connect else []))
-    return conf
+    return peer_config([listen] if listen else [], [connect] if connect else [])
 
 
 class ZenohCoordinator:

@@ -81,14 +81,10 @@ def import_zenoh() -> Any:
 def session_config(ros: RosConfig, *, listen: bool = True, connect: Iterable[str] = ()) -> Any:
     """The Zenoh configuration: a peer listening on ``ros.listen`` (when ``listen``),
     connecting to ``ros.connect`` and ``connect``, scouting off."""
-    zenoh = import_zenoh()
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps("peer"))
-    conf.insert_json5("listen/endpoints", json.dumps([ros.listen] if listen else []))
-    conf.insert_json5("connect/endpoints", json.dumps([*ros.connect, *connect]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("scouting/gossip/enabled", "false")
-    return conf
+    from harvester.app.zenoh_peer import peer_config
+
+    import_zenoh()  # the one-line error without the extra
+    return peer_config([ros.listen] if listen else [], [*ros.connect, *connect])
 
 
 def attachment(sequence: int, stamp_ns: int, gid: bytes) -> bytes:
