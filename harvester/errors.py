@@ -63,6 +63,20 @@ class DataError(UserError):
     message names the file."""
 
 
+class NetworkError(UserError):
+    """A network session of the application cannot be opened (the optional extra ``ros``
+    is missing, an endpoint is taken or not allowed, a token file cannot be written): one
+    line naming what."""
+
+
+class RosError(NetworkError):
+    """The ROS 2 bridge or the recorder cannot start (``--ros``, ``--record``)."""
+
+
+class CoordinatorError(NetworkError):
+    """The arms' coordinator session cannot be opened (``harvester coordinator``)."""
+
+
 # --------------------------------------------------------------------------------------
 # Devices
 # --------------------------------------------------------------------------------------

@@ -21,13 +21,8 @@ import threading
 from typing import Any
 
 from harvester.config import Config, CoordinatorConfig
-from harvester.errors import UsageError, UserError
+from harvester.errors import CoordinatorError, UsageError
 from harvester.logs import get_logger
-
-
-class CoordinatorError(UserError):
-    """The coordinator's session cannot be opened (the extra is missing, the endpoint is
-    taken): one line naming what."""
 
 
 def open_session(listen: str | None = None, connect: str | None = None) -> Any:

@@ -52,7 +52,7 @@ from typing import Any
 
 from harvester.app.ros import messages as m
 from harvester.config import RosConfig
-from harvester.errors import UserError
+from harvester.errors import RosError
 from harvester.logs import get_logger
 
 Handler = Callable[[dict[str, Any]], dict[str, Any]]
@@ -63,11 +63,6 @@ TOKEN_NAME = "ros-control.token"
 NODE_NAME = "harvester"
 #: Longest control query payload, bytes (as the Unix socket's line).
 MAX_QUERY = 4096
-
-
-class RosError(UserError):
-    """The bridge cannot start (the ``ros`` extra is missing, the endpoint is taken, the
-    token file cannot be written): one line naming what."""
 
 
 def import_zenoh() -> Any:
