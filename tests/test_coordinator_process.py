@@ -4,17 +4,14 @@ as a process, arms talking to it over Zenoh on loopback, sections kept in step, 
 
 from __future__ import annotations
 
-import json
-import os
 import signal
 import socket
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
 
 import pytest
+from fakes.process import LoggedProcess
 
 from harvester.app.coordinator import core
 from harvester.app.coordinator.service import Coordinator
@@ -159,60 +156,14 @@ def test_an_arm_ahead_waits_for_the_other_to_leave_the_section_then_starts_afres
 # --------------------------------------------------------------------------------------
 
 
-class Process:
+class Process(LoggedProcess):
     """A ``harvester`` subprocess; its JSON log lines (stdout and stderr) collected."""
 
+    EVENT_TIMEOUT = 60.0
+    WAIT_TIMEOUT = 60.0
+
     def __init__(self, *argv: str, cwd: Path = ROOT):
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "harvester.app.cli", "--log-format", "json", *argv],
-            cwd=cwd, env=dict(os.environ), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-            text=True)
-        self.events: list[dict] = []
-        self.other: list[str] = []
-        self.cond = threading.Condition()
-        self.threads = [threading.Thread(target=self._read, args=(s,), daemon=True)
-                        for s in (self.proc.stdout, self.proc.stderr)]
-        for th in self.threads:
-            th.start()
-
-    def _read(self, stream) -> None:
-        for line in stream:
-            try:
-                event = json.loads(line)
-            except ValueError:
-                event = None
-            with self.cond:
-                (self.events if isinstance(event, dict) else self.other).append(
-                    event if isinstance(event, dict) else line)
-                self.cond.notify_all()
-
-    def event(self, name: str, timeout: float = 60.0) -> dict:
-        deadline = time.monotonic() + timeout
-        with self.cond:
-            while True:
-                for e in self.events:
-                    if e.get("event") == name:
-                        return e
-                left = deadline - time.monotonic()
-                if left <= 0 or (self.proc.poll() is not None and not any(
-                        th.is_alive() for th in self.threads)):
-                    raise AssertionError(f"no {name}: {self.events[-8:]} {self.other[-8:]}")
-                self.cond.wait(min(left, 0.5))
-
-    def names(self) -> list[str]:
-        with self.cond:
-            return [e.get("event") for e in self.events]
-
-    def wait(self, timeout: float = 60.0) -> int:
-        rc = self.proc.wait(timeout)
-        for th in self.threads:
-            th.join(5)
-        return rc
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait(10)
+        super().__init__(["--log-format", "json", *argv], cwd=cwd, json_stderr=True)
 
 
 @pytest.fixture

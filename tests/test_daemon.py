@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 import structlog
 from fakes.cycle import Sphere, rig
+from fakes.process import LoggedProcess
 
 from harvester.app.daemon.control import ControlServer, read_line, request
 from harvester.app.daemon.sdnotify import Notifier, socket_address
@@ -167,7 +168,7 @@ def test_control_server_answers_json_lines_and_refuses_garbage(tmp_path):
 # --------------------------------------------------------------------------------------
 
 
-class DaemonProcess:
+class DaemonProcess(LoggedProcess):
     """``harvester daemon`` in a subprocess; its JSON log lines collected as they come."""
 
     def __init__(
@@ -184,10 +185,7 @@ class DaemonProcess:
             self.config.write_text(toml)
         self.db = tmp_path / "h.db"
         self.control = control or tmp_path / "run" / "control.sock"
-        cmd = [
-            sys.executable,
-            "-m",
-            "harvester.app.cli",
+        argv = [
             "--config",
             str(self.config),
             "daemon",
@@ -197,86 +195,7 @@ class DaemonProcess:
             str(self.control),
             *args,
         ]
-        full_env = {**os.environ, **(env or {})}
-        self.proc = subprocess.Popen(
-            cmd,
-            cwd=ROOT,
-            env=full_env,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        self.events: list[dict] = []
-        self.other: list[str] = []
-        self.cond = threading.Condition()
-        self._threads = [
-            threading.Thread(target=self._read_stdout, daemon=True),
-            threading.Thread(target=self._read_stderr, daemon=True),
-        ]
-        for t in self._threads:
-            t.start()
-
-    def _read_stdout(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            try:
-                event = json.loads(line)
-            except ValueError:
-                event = None
-            with self.cond:
-                if isinstance(event, dict):
-                    self.events.append(event)
-                else:
-                    self.other.append(line)
-                self.cond.notify_all()
-
-    def _read_stderr(self) -> None:
-        assert self.proc.stderr is not None
-        for line in self.proc.stderr:
-            with self.cond:
-                self.other.append(line)
-
-    def wait_for(self, pred, timeout: float = 120.0, after: int = 0) -> dict:
-        deadline = time.monotonic() + timeout
-        with self.cond:
-            while True:
-                for e in self.events[after:]:
-                    if pred(e):
-                        return e
-                left = deadline - time.monotonic()
-                if left <= 0 or (self.proc.poll() is not None and not self._more()):
-                    raise AssertionError(
-                        f"no matching event; last: {self.events[-5:]}; other: {self.other[-10:]}"
-                    )
-                self.cond.wait(min(left, 0.5))
-
-    def _more(self) -> bool:
-        return any(t.is_alive() for t in self._threads)
-
-    def event(self, name: str, timeout: float = 120.0, after: int = 0, **match) -> dict:
-        return self.wait_for(
-            lambda e: e.get("event") == name and all(e.get(k) == v for k, v in match.items()),
-            timeout,
-            after,
-        )
-
-    def names(self) -> list[str]:
-        with self.cond:
-            return [e.get("event") for e in self.events]
-
-    def signal(self, sig: int) -> None:
-        self.proc.send_signal(sig)
-
-    def wait(self, timeout: float = 90.0) -> int:
-        rc = self.proc.wait(timeout)
-        for t in self._threads:
-            t.join(5)
-        return rc
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait(10)
+        super().__init__(argv, cwd=ROOT, env=env)
 
 
 @pytest.fixture
