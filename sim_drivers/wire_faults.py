@@ -5,7 +5,8 @@ stalls and scripted unplug/replug. :class:`FaultyWire` applies the byte-level on
 direction. :class:`FaultyPty` is the device's end of the serial line: a pseudo-terminal
 (``os.openpty``) behind a stable path (a symlink that survives a simulated unplug, like
 ``/dev/serial/by-id/...``), with the faults applied to the bytes in both directions, the
-stalls holding them and the unplugs closing the pseudo-terminal for a while. It knows
+stalls holding them (then delivering them in order, ahead of anything newer: a wire never
+reorders bytes) and the unplugs closing the pseudo-terminal for a while. It knows
 nothing of frames: it hands the received bytes to a callback and sends what it is given.
 """
 
@@ -223,6 +224,10 @@ class FaultyPty:
         if time.monotonic() < self._stall_until:
             self._held_in += data
         else:
+            # a wire never reorders: what a stall held goes first, also when the stall
+            # ended after this loop's tick (the host may already have answered the first
+            # frame sent after it, and its answer must not overtake what it sent before)
+            self._release_held()
             self._on_bytes(data)
         return True
 
@@ -252,6 +257,8 @@ class FaultyPty:
         if time.monotonic() < self._stall_until:
             self._held_out += data
         else:
+            self._txbuf += self._held_out  # what a stall held goes out first
+            self._held_out.clear()
             self._txbuf += data
             self.flush()
 
@@ -267,12 +274,18 @@ class FaultyPty:
                 return False
             self._replug_at = None
             self._plug()
-        if now >= self._stall_until and (self._held_in or self._held_out):
-            held_in, self._held_in = bytes(self._held_in), bytearray()
+        if now >= self._stall_until:
+            self._release_held()
+        return True
+
+    def _release_held(self) -> None:
+        """Deliver what a stall held, in both directions, ahead of anything newer."""
+        if self._held_out:
             self._txbuf += self._held_out
             self._held_out.clear()
+        if self._held_in:
+            held_in, self._held_in = bytes(self._held_in), bytearray()
             self._on_bytes(held_in)
-        return True
 
     def inject(self, kind: str, duration: float, now: float) -> None:
         """Start a ``"stall"`` or an ``"unplug"`` of ``duration`` seconds at ``now``."""

@@ -1,6 +1,7 @@
 """The firmware emulator as a reference for the wire protocol (``docs/protocol.md``): the
 reply cache answers only true retransmissions, and setpoint steps beyond what the limits
-allow in a control period are refused and fault the arm. A raw host writes frames on the
+allow in a control period are refused and fault the arm; a stall on the wire delivers what
+it held in order, ahead of anything newer. A raw host writes frames on the
 pseudo-terminal where the test needs to choose sequence numbers itself."""
 
 from __future__ import annotations
@@ -27,19 +28,24 @@ from drivers.protocol import (
     Frame,
     FrameDecoder,
     GripperClose,
+    Home,
     JointStateMsg,
     Message,
     MsgType,
     Nak,
     NakCode,
+    Setpoint,
+    Stop,
     encode_frame,
 )
 from harvester.hardware import DeviceFault
 from sim_drivers.firmware import (
     STEP_TOLERANCE,
+    FaultyPty,
     FirmwareEmulator,
     IdealArm,
     IdealGripper,
+    WireFaults,
 )
 
 HOME = np.array(ARM.home)
@@ -251,3 +257,88 @@ def test_a_jerk_limited_stream_at_the_full_limits_never_trips_the_step_check(
     assert violations == [] and latched is None
     if drop_rate:
         assert emu.setpoints_filled > 0
+
+
+# ----- a stall keeps the wire's order ---------------------------------------------------------
+
+
+def _pump(wire: FaultyPty) -> None:
+    """What the emulator loop does between two ticks: read and hand on what the host wrote
+    (no ``tick``, so nothing a stall held is released by it)."""
+    for _ in range(3):
+        wire.poll(0.01)
+
+
+def _read_host(fd: int) -> bytes:
+    data = bytearray()
+    for _ in range(20):
+        try:
+            data += os.read(fd, 4096)
+        except BlockingIOError:
+            if data:
+                break
+            time.sleep(0.005)
+    return bytes(data)
+
+
+def test_a_stall_delivers_what_it_held_ahead_of_anything_newer() -> None:
+    """Bytes that arrive after a stall ended but before the loop's next ``tick`` must not
+    overtake the bytes the stall held, in either direction: a wire never reorders."""
+    got = bytearray()
+    wire = FaultyPty(WireFaults(), got.extend, lambda: None)
+    wire.open()
+    host = RawHost(wire.device_path)
+    try:
+        wire.inject("stall", 0.05, time.monotonic())
+        os.write(host.fd, b"old-in")
+        wire.send(b"old-out")
+        _pump(wire)
+        assert bytes(got) == b""  # held
+        time.sleep(0.06)  # the stall is over; no tick has released what it held
+        os.write(host.fd, b"new-in")
+        wire.send(b"new-out")
+        _pump(wire)
+        assert bytes(got) == b"old-innew-in"
+        assert _read_host(host.fd) == b"old-outnew-out"
+    finally:
+        host.close()
+        wire.close()
+
+
+def test_setpoints_held_by_a_stall_are_applied_before_a_stop_sent_after_it() -> None:
+    """The campaign's flake (``test_fault_campaign_over_setpoint_streaming``): setpoints
+    the host streamed into a stall, then (stall over, before the emulator's next tick) the
+    host's STOP. The STOP must reach the firmware after them; had it overtaken them, it
+    would restart the stream and the first held setpoint, a control period ahead of where
+    the arm stopped, would be refused as a step from rest (``step_q1=0.002>6.4e-05``)."""
+    ideal = IdealArm()
+    emu = FirmwareEmulator(ideal, limits=LIMITS)  # not started: the test runs its loop
+    emu.wire.open()
+    host = RawHost(emu.device_path)
+    try:
+        os.write(host.fd, encode_frame(Enable(), 0) + encode_frame(Home(), 1))
+        _pump(emu.wire)
+        assert ideal.enabled and ideal.homed
+
+        def setpoint(k: int) -> bytes:
+            p = HOME + np.array([0.002 * k, 0.0, 0.0])
+            v = np.array([0.5 if k else 0.0, 0.0, 0.0])
+            return encode_frame(Setpoint.of(p, v, ZERO), k)
+
+        os.write(host.fd, setpoint(0) + setpoint(1))
+        _pump(emu.wire)
+        assert emu.setpoints_applied == 2
+        emu.wire.inject("stall", 0.05, time.monotonic())
+        os.write(host.fd, setpoint(2) + setpoint(3))  # streamed into the stall
+        _pump(emu.wire)
+        assert emu.setpoints_applied == 2  # held
+        time.sleep(0.06)  # the stall is over; no tick has released what it held
+        os.write(host.fd, encode_frame(Stop(), 2))
+        _pump(emu.wire)
+        emu.wire.tick(time.monotonic(), emu.now())  # releases whatever is still held
+        assert emu.violations == [] and emu.latched_fault is None
+        assert emu.setpoints_applied == 4 and ideal.stop_calls == 1
+        np.testing.assert_allclose(ideal.q, HOME + np.array([0.006, 0.0, 0.0]), atol=1e-6)
+    finally:
+        host.close()
+        emu.stop()
