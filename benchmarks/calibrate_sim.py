@@ -116,6 +116,15 @@ CANDIDATES: dict[str, dict[str, dict[str, object]]] = {
     "rod-stiffness_peduncle25-40": {"cultivar": {"peduncle_length": (0.025, 0.040)},
                                     "physics": {"peduncle_modulus": 60e6 * 15 / 8,
                                                 "stem_modulus": 200e6 * 14 / 9}},
+    # round 9: friction, never tried before. The field's central failures (Table 2:
+    # berries held together by "static contact force", obstacles pushed up with the
+    # target) need berries that do not slide off each other as easily; fruit skin on fruit
+    # is 0.3-0.8 (docs/simulator.md), plastic on fruit 0.3-0.7
+    "berry-friction0.8": {"physics": {"friction_berry": 0.8}},
+    "berry-friction0.8_peduncle25-40": {"cultivar": {"peduncle_length": (0.025, 0.040)},
+                                        "physics": {"friction_berry": 0.8}},
+    "gripper-friction0.7": {"physics": {"friction_gripper": 0.7}},
+    "berry-friction0.4": {"physics": {"friction_berry": 0.4}},
 }
 
 
