@@ -77,6 +77,37 @@ def test_an_idle_arm_in_the_way_is_asked_to_move() -> None:
     assert (c.kind, c.move) == (WAIT, True)
 
 
+def test_an_arm_that_has_left_blocks_for_good_and_is_no_reason_to_wait() -> None:
+    # arm 1 finished and stays parked at 0.65 (its end of the row): a berry of arm 0's
+    # at 0.30 would reserve (-0.41, 0.36), 0.23 from arm 1's (0.59, 0.71); waiting for
+    # arm 1 to move would be waiting for ever
+    s = core.leave(Section(), 1, 0.65, RULES)
+    assert s.left == frozenset({1}) and s.parked[1] == pytest.approx((0.59, 0.71))
+    s = detected(s, 0, [cand(0.30)])
+    assert choose(s, 0, -0.35, -0.35, RULES).kind == DONE
+    # the same place held by an arm that is only idle (it may move): wait
+    idle = detected(park(Section(), 1, 0.65, RULES), 0, [cand(0.30)])
+    assert choose(idle, 0, -0.35, -0.35, RULES).kind == WAIT
+    # a berry clear of it is still given; an arm that asks again is back on the row
+    s = detected(s, 0, [cand(0.30), cand(0.10)])
+    assert (choose(s, 0, -0.35, -0.35, RULES).kind, choose(s, 0, -0.35, -0.35, RULES).index) \
+        == (TARGET, 1)
+    assert core.back(s, 1).left == frozenset()
+
+
+def test_the_service_marks_an_arm_that_leaves_and_forgets_it_when_it_asks_again() -> None:
+    c = Coordinator(RULES)
+    assert c.handle({"kind": "leave", "arm": 1, "finished": None, "tool_x": 0.65,
+                     "away": False})["kind"] == "ok"
+    assert c.section.left == frozenset({1})
+    reply = c.handle({"kind": "choose", "arm": 0, "finished": None, "tool_x": -0.35,
+                      "punnet_x": -0.35, "candidates": [[0.30, 0.45, 0.32, 0.30]]})
+    assert reply["kind"] == DONE
+    c.handle({"kind": "choose", "arm": 1, "finished": None, "tool_x": 0.65,
+              "punnet_x": 0.95, "candidates": []})
+    assert c.section.left == frozenset()
+
+
 def test_an_aborted_target_is_handed_to_the_other_arm_first_and_never_back() -> None:
     p = cand(0.25)
     s = detected(Section(), 0, [p])

@@ -19,13 +19,17 @@ picked and no other arm is working on:
 3. then, rather than wait, a berry of another arm's share (the one furthest from the
    other arms first);
 4. within each, slice by slice from left to right (``column`` wide, so the arms, both
-   working the same way, keep apart), the lowest first within a slice (the controller's
-   own rule: the lowest berries are the obstacles below the others).
+   working the same way, keep apart; working from each end inwards, tried, made the arms
+   meet in the middle at the end and wait for each other: README, "Two arms on one
+   row"), the lowest first within a slice (the controller's own rule: the lowest berries
+   are the obstacles below the others).
 
 When every such candidate is blocked by the clearance, or another arm works on a berry
 this arm could take over if that attempt aborts, the arm waits (and moves out of the way
 first when it is an idle arm's place that blocks it, so two idle arms never block each
-other); otherwise it is done.
+other); otherwise it is done. A candidate blocked by an arm that has *left* (it finished
+and stays parked where it is, out of the way at its end of the row) is blocked for good:
+it is no reason to wait.
 """
 
 from __future__ import annotations
@@ -81,7 +85,8 @@ class Claim:
 class Section:
     """What the coordinator knows of the section: every arm's latest candidates, who
     works on what, where the idle arms are (their reserved intervals), what was picked,
-    and the aborted attempts (arm, position)."""
+    the aborted attempts (arm, position), and the arms that have left (finished; parked
+    for good)."""
 
     detections: Mapping[int, tuple[Candidate, ...]] = field(
         default_factory=lambda: MappingProxyType({}))
@@ -89,6 +94,7 @@ class Section:
     parked: Mapping[int, Interval] = field(default_factory=lambda: MappingProxyType({}))
     picked: tuple[Vec3, ...] = ()
     aborted: tuple[tuple[int, Vec3], ...] = ()
+    left: frozenset[int] = frozenset()
 
 
 @dataclass(frozen=True)
@@ -218,6 +224,10 @@ def choose(section: Section, arm: int, tool_x: float, punnet_x: float,
     mine = section.detections.get(arm, ())
     r = rules.match_radius
     held = others(section, arm)
+    # the places of arms that have left: they will not move (a candidate they block is
+    # blocked for good)
+    settled = [section.parked[k] for k in sorted(section.left - {arm})
+               if k in section.parked and k not in section.working]
     held_working = [c.reserved for k, c in section.working.items() if k != arm]
     busy = [c.position for k, c in section.working.items() if k != arm]
     theirs_aborted = [p for k, p in section.aborted if k != arm]
@@ -232,6 +242,8 @@ def choose(section: Section, arm: int, tool_x: float, punnet_x: float,
             continue
         reserved = swept([tool_x, p[0], punnet_x], rules.margin)
         if not compatible(reserved, held, rules.clearance):
+            if not compatible(reserved, settled, rules.clearance):
+                continue  # blocked by an arm that has left: for good
             waiting = True
             moving = moving or compatible(reserved, held_working, rules.clearance)
             continue
@@ -275,6 +287,17 @@ def finish(section: Section, arm: int, success: bool) -> Section:
 def depart(section: Section, arm: int) -> Section:
     """Arm ``arm`` has left the row: it holds no interval any more."""
     return replace(section, parked=_with(section.parked, arm, None))
+
+
+def leave(section: Section, arm: int, tool_x: float, rules: Rules) -> Section:
+    """Arm ``arm`` has finished and stays parked with its tool at ``tool_x`` (it will not
+    move again unless it asks for a target again: :func:`back`)."""
+    return replace(park(section, arm, tool_x, rules), left=section.left | {arm})
+
+
+def back(section: Section, arm: int) -> Section:
+    """Arm ``arm`` asks again: it has not left (any more)."""
+    return replace(section, left=section.left - {arm}) if arm in section.left else section
 
 
 def arrived(section: Section, arm: int, tool_x: float, punnet_x: float,

@@ -115,7 +115,7 @@ class Coordinator:
             self.section = core.finish(self.section, arm, False)
         candidates = [core.Candidate((float(c[0]), float(c[1]), float(c[2])), float(c[3]))
                       for c in m["candidates"]]
-        s = core.park(self.section, arm, tool_x, self.rules)
+        s = core.park(core.back(self.section, arm), arm, tool_x, self.rules)
         s = core.detected(s, arm, candidates)
         if any(k not in s.detections for k in self.expect):
             choice = core.Choice(core.WAIT)  # not everybody has told what it sees yet
@@ -151,6 +151,6 @@ class Coordinator:
         if m.get("away"):  # the arm left the row (one arm moved to its next base)
             self.section = core.depart(self.section, arm)
         else:
-            self.section = core.park(self.section, arm, float(m["tool_x"]), self.rules)
+            self.section = core.leave(self.section, arm, float(m["tool_x"]), self.rules)
         self.section = core.detected(self.section, arm, ())
         return {"kind": "ok"}
