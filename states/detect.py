@@ -11,7 +11,7 @@ import numpy as np
 from harvester.hardware import HardwareError, RGBDFrame
 from harvester.motion.scara import UnreachableError
 from harvester.perception.pipeline import Target, perceive
-from states.context import Attempt, Context
+from states.context import AGAIN, Attempt, Context
 
 #: Camera captures tried before a missing frame becomes a fault.
 CAPTURE_TRIES = 3
@@ -70,21 +70,21 @@ def find_candidates(ctx: Context) -> list[Target]:
     return candidates
 
 
-def choose(ctx: Context) -> tuple[Target, list[Target]] | None:
-    """The next target and the candidates it came from, or ``None`` when none is left:
-    the lowest candidate, or what ``ctx.chooser`` says (it may wait and have this look
-    again)."""
-    while True:
-        candidates = find_candidates(ctx)
-        if ctx.chooser is None:
-            if not candidates:
-                return None
-            return min(candidates, key=lambda t: float(t.box.lo[2])), candidates
-        choice = ctx.chooser(ctx, candidates)
-        if choice is None:
+def choose(ctx: Context) -> tuple[Target, list[Target]] | str | None:
+    """The next target and the candidates it came from, ``None`` when none is left, or
+    :data:`~states.context.AGAIN`: the lowest candidate, or what ``ctx.chooser`` says (it
+    may have waited, and then ``detect`` looks again)."""
+    candidates = find_candidates(ctx)
+    if ctx.chooser is None:
+        if not candidates:
             return None
-        if not isinstance(choice, str):  # AGAIN: it waited, look again
-            return choice, candidates
+        return min(candidates, key=lambda t: float(t.box.lo[2])), candidates
+    choice = ctx.chooser(ctx, candidates)
+    if choice is None:
+        return None
+    if isinstance(choice, str):  # AGAIN: it waited, look again
+        return AGAIN
+    return choice, candidates
 
 
 def run(ctx: Context) -> str:
@@ -93,6 +93,8 @@ def run(ctx: Context) -> str:
     chosen = choose(ctx)
     if chosen is None:
         return "finished"
+    if isinstance(chosen, str):
+        return "look_again"  # through the machine: a stop or a pause is honoured here
     target, candidates = chosen
     ctx.candidates = candidates
     record = ctx.store.start_attempt(

@@ -5,7 +5,7 @@ This module is the single place that decides what happens next: :data:`STATES`,
 in its own module (``states/<stage>.py``); it returns the name of the trigger to fire.
 
     idle -> detect -> align -> separate(bottom_push -> upward_zigzag [-> drag]) -> cut
-         -> retreat -> detect ...  (no target left: done)
+         -> retreat -> detect ...  (no target left: done; told to wait: detect again)
     abort (from align, separate, cut, retreat) -> detect;  any -> fault -> reset -> idle
     a requested stop (``Context.stop_requested``, from any running state) -> interrupted
          -> done
@@ -104,6 +104,9 @@ TRANSITIONS: list[dict] = [
     {"trigger": "start", "source": "idle", "dest": "detect"},
     {"trigger": "target_found", "source": "detect", "dest": "align"},
     {"trigger": "finished", "source": "detect", "dest": "done"},
+    # the chooser (a coordinator) said wait: look again, through the machine, so that a
+    # stop or a pause (the ``on_enter`` hook) is honoured between looks
+    {"trigger": "look_again", "source": "detect", "dest": "detect"},
     {"trigger": "aligned", "source": "align", "dest": "separate"},
     {"trigger": "pushed", "source": "separate.bottom_push", "dest": "separate.upward_zigzag"},
     {"trigger": "swallowed", "source": "separate.upward_zigzag", "dest": "cut"},

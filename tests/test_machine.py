@@ -130,3 +130,42 @@ def test_state_groups_are_tags_of_the_machine_states(tmp_path):
     assert not m.finished
     text = mermaid(m)
     assert "    done --> [*]" in text and "    fault --> [*]" in text
+
+
+def test_a_chooser_that_says_wait_looks_again_through_the_machine(tmp_path):
+    """A coordinator's "wait" comes back through the machine (``detect`` again, with its
+    ``on_enter``), so a stop requested while the arm waits is taken at the next look,
+    not after the whole wait."""
+    from states.context import AGAIN
+
+    _, store, m = make(tmp_path, [berry(0.06, 0.40, 0.32)])
+    looks: list[str] = []
+
+    def wait_then_pick(ctx, candidates):
+        looks.append("look")
+        if len(looks) < 3:
+            return AGAIN
+        return candidates[0] if candidates else None
+
+    entered: list[str] = []
+    m.ctx.chooser = wait_then_pick
+    m.on_enter = lambda state, ctx: entered.append(state)
+    assert m.run() == "done"
+    assert m.ctx.history[:5] == ["idle", "detect", "detect", "detect", "align"]
+    assert entered[:5] == ["idle", "detect", "detect", "detect", "align"]
+    assert [res.success for res in m.ctx.results] == [True]
+
+    (tmp_path / "stop").mkdir()
+    _, _, m = make(tmp_path / "stop", [berry(0.06, 0.40, 0.32)])
+    asked: list[int] = []
+
+    def wait_for_ever(ctx, candidates):
+        asked.append(1)
+        if len(asked) == 2:
+            ctx.stop_requested.set()  # say, the daemon's control socket
+        return AGAIN
+
+    m.ctx.chooser = wait_for_ever
+    assert m.run() == "done"
+    assert "interrupted" in m.ctx.history and len(asked) == 2
+    assert m.ctx.results == []
