@@ -138,7 +138,7 @@ def test_a_chooser_that_says_wait_looks_again_through_the_machine(tmp_path):
     not after the whole wait."""
     from states.context import AGAIN
 
-    _, store, m = make(tmp_path, [berry(0.06, 0.40, 0.32)])
+    _, _, m = make(tmp_path, [berry(0.06, 0.40, 0.32)])
     looks: list[str] = []
 
     def wait_then_pick(ctx, candidates):
