@@ -12,7 +12,14 @@ import numpy as np
 import pytest
 
 from harvester.app.cli import main
-from harvester.app.evaluation.arms import RowJob, run_row
+from harvester.app.evaluation.arms import (
+    RowJob,
+    RowRun,
+    figures,
+    ratio_interval,
+    run_row,
+    time_ratio_cap,
+)
 from harvester.config import Config
 from sim_drivers.row import Lockstep, RowLayout, SimRow, Track, clearance_report, row_scene
 from sim_drivers.scene import generate_scene, shifted
@@ -183,3 +190,28 @@ def test_evaluate_arms_2_prints_the_comparison_and_writes_results_json(tmp_path,
     assert f["time_ratio"] == pytest.approx(one["section_time_s"] / two["section_time_s"])
     assert [r["arms"] for r in data["rows"]["1"]] == [1]
     assert data["rows"]["2"][0]["clearance"]["violations"] == 0
+
+
+def _row(seed: int, arms: int, picks: int, time: float, halves: list[float]) -> RowRun:
+    return RowRun(seed=seed, arms=arms, picks=picks, attempts=10, section_time_s=time,
+                  arm_times_s=halves, arm_picks=[picks, 0], arm_attempts=[5, 5], cut=picks,
+                  clearance=None, hand_overs=0, waited_s=0.0)
+
+
+def test_the_ratio_has_a_paired_row_interval_and_the_halves_cap_the_time() -> None:
+    one = [_row(1, 1, 4, 100.0, [60.0, 40.0]), _row(2, 1, 2, 80.0, [20.0, 60.0])]
+    two = [_row(1, 2, 4, 60.0, [60.0, 40.0]), _row(2, 2, 2, 60.0, [20.0, 60.0])]
+    runs = {1: one, 2: two}
+    # each row's longer half: 60 + 60 s of one arm's 180 s
+    assert time_ratio_cap(one) == pytest.approx(1.5)
+    # resampled rows: row 1 twice (ratio 5/3), row 2 twice (4/3), one of each (3/2)
+    assert ratio_interval(runs) == pytest.approx((4 / 3, 5 / 3))
+    f = figures(runs)
+    assert f["ratio"] == pytest.approx(1.5)
+    assert f["ratio_ci95"] == pytest.approx((4 / 3, 5 / 3)) and f["time_ratio_cap"] == 1.5
+    # the same row three times: no spread; one row, or no pick at all: no interval
+    assert ratio_interval({1: [one[0]] * 3, 2: [two[0]] * 3}) == pytest.approx((5 / 3, 5 / 3))
+    assert ratio_interval({1: one[:1], 2: two[:1]}) is None
+    none = [_row(k, 1, 0, 50.0, [25.0, 25.0]) for k in (1, 2)]
+    assert ratio_interval({1: none, 2: two}) is None
+    assert time_ratio_cap([]) is None

@@ -32,6 +32,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from harvester.config import Config
 
 #: m along the row: the least distance between the two arms' working intervals.
@@ -274,7 +276,42 @@ def figures(runs: dict[int, list[RowRun]]) -> dict[str, Any]:
     # how much less time the same rows take with two arms (one arm's time / two arms')
     out["time_ratio"] = (one["section_time_s"] / both["section_time_s"]
                          if one and both and both["section_time_s"] > 0 else None)
+    out["ratio_ci95"] = ratio_interval(runs)
+    out["time_ratio_cap"] = time_ratio_cap(runs.get(1, []))
     return out
+
+
+def ratio_interval(runs: dict[int, list[RowRun]], draws: int = 4000,
+                   seed: int = 0) -> tuple[float, float] | None:
+    """A 95 % interval of the picks-per-minute ratio (two arms / one arm): the rows
+    resampled with replacement, each row's one-arm and two-arm runs together (paired), the
+    ratio of the resampled totals each time; the 2.5 and 97.5 percentiles. It carries the
+    picks' chance (about 200 attempts at about 20 % give +-6 picks) and the rows' spread.
+    ``None`` with fewer than two rows, or when no resample has a pick with one arm."""
+    one, two = runs.get(1, []), runs.get(2, [])
+    if len(one) < 2 or len(one) != len(two):
+        return None
+    p1, t1, p2, t2 = (np.array([getattr(r, k) for r in rs], dtype=float)
+                      for rs, k in ((one, "picks"), (one, "section_time_s"),
+                                    (two, "picks"), (two, "section_time_s")))
+    idx = np.random.default_rng(seed).integers(0, len(one), (draws, len(one)))
+    a, b, c, d = (x[idx].sum(axis=1) for x in (p1, t1, p2, t2))
+    ok = (a > 0) & (d > 0)
+    if not ok.any():
+        return None
+    ratio = (c[ok] / d[ok]) / (a[ok] / b[ok])
+    lo, hi = np.percentile(ratio, [2.5, 97.5])
+    return float(lo), float(hi)
+
+
+def time_ratio_cap(one_arm: Sequence[RowRun]) -> float | None:
+    """The most two arms could gain in time if each took one of the one-arm harvests of
+    every row (its two bases' halves) and never waited: the one-arm time over the sum of
+    each row's longer half. The halves are uneven, so this is below 2 (``None`` without
+    rows)."""
+    longer = sum(max(r.arm_times_s) for r in one_arm if r.arm_times_s)
+    total = sum(r.section_time_s for r in one_arm)
+    return total / longer if longer > 0 else None
 
 
 def format_arms(cultivar: str, seeds: Sequence[int], policy: str,
@@ -306,6 +343,9 @@ def format_arms(cultivar: str, seeds: Sequence[int], policy: str,
             f"{'-' if closest is None else f'{closest:.3f} m'} |")
     one, two = f["arms1"], f["arms2"]
     ratio = "-" if f["ratio"] is None else f"{f['ratio']:.2f}x"
+    ratio += " picks per minute"
+    if f["ratio"] is not None and f["ratio_ci95"] is not None:
+        ratio += " (95 % interval, rows resampled: {:.2f}-{:.2f})".format(*f["ratio_ci95"])
     lines += [
         "",
         f"one arm:  {one['picks']} picks / {one['attempts']} attempts in "
@@ -313,12 +353,17 @@ def format_arms(cultivar: str, seeds: Sequence[int], policy: str,
         f"two arms: {two['picks']} picks / {two['attempts']} attempts in "
         f"{two['section_time_s']:.1f} s: {two['picks_per_minute']:.2f} picks per minute "
         f"({two['hand_overs']} hand-overs, {two['waited_s']:.0f} s waited)",
-        f"two arms / one arm: {ratio} picks per minute"
+        f"two arms / one arm: {ratio}"
         + ("" if f["time_ratio"] is None
            else f" (one arm's time / two arms': {f['time_ratio']:.2f})")
         + f"; clearance violations: {f['clearance_violations']} in "
         f"{f['control_cycles_checked']} control cycles",
     ]
+    if f["time_ratio_cap"] is not None:
+        lines.append(
+            f"balance: two arms each taking one of one arm's two harvests of every row, "
+            f"never waiting, would gain at most {f['time_ratio_cap']:.2f}x in time "
+            "(the busier half of each row decides)")
     return "\n".join(lines)
 
 
