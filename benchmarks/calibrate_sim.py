@@ -33,6 +33,8 @@ import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from harvester.app.evaluation.field import CALIBRATION_SETTING, CALIBRATION_TOLERANCES
@@ -125,7 +127,57 @@ CANDIDATES: dict[str, dict[str, dict[str, object]]] = {
                                         "physics": {"friction_berry": 0.8}},
     "gripper-friction0.7": {"physics": {"friction_gripper": 0.7}},
     "berry-friction0.4": {"physics": {"friction_berry": 0.4}},
+    # round 10: a model change tried here first, before it goes into the simulator (audit
+    # finding 5: reflective IR sensors see leaves and stems, which reflect strongly in the
+    # near infrared; the simulated ones see only berries and flowers). "patch" names a
+    # function of this script applied in the worker processes only
+    "ir-sees-plants": {"patch": {"ir_sees_plants": True}},
+    "ir-sees-plants_peduncle25-40": {"cultivar": {"peduncle_length": (0.025, 0.040)},
+                                     "patch": {"ir_sees_plants": True}},
 }
+
+
+def _ir_sees_plants() -> None:
+    """The IR sensors also see peduncles, truss stems and leaves (MuJoCo's ray cast
+    against those geoms, each sensor's rays as for the berries): the nearer of that hit
+    and the berries' is the sensor's gap. Ray casting only: the physics is unchanged."""
+    import mujoco
+
+    from sim_drivers import gripper as gripper_module
+    from sim_drivers.physics.model import BIT_LEAF, BIT_SEGMENT
+
+    berries_only = gripper_module.SimGripper._gap_distances
+    group = 3
+    mask = np.zeros(6, dtype=np.uint8)
+    mask[group] = 1
+
+    def gap_distances(self):  # type: ignore[no-untyped-def]
+        gaps = berries_only(self)
+        w = self.world
+        m, d = w.model, w.data
+        if getattr(w, "_ir_plants_grouped", False) is False:
+            plant = (m.geom_contype & (BIT_LEAF | BIT_SEGMENT)) != 0
+            m.geom_group[plant] = group
+            w._ir_plants_grouped = True
+        pos, look = self.sensor_poses()
+        rays = self._view_rays(look)
+        limit = 2 * self.geometry.pivot_radius
+        geomid = np.zeros(1, dtype=np.int32)
+        out = gaps.copy()
+        for k in range(3):
+            for r in rays[k]:
+                vec = np.array([r[0], r[1], 0.0])
+                dist = mujoco.mj_ray(m, d, pos[k], vec, mask, 1, -1, geomid)
+                if 0 <= dist < limit and dist < out[k]:
+                    out[k] = dist
+        if np.isfinite(out).any():
+            self._any_near = True
+        return out
+
+    gripper_module.SimGripper._gap_distances = gap_distances  # type: ignore[method-assign]
+
+
+PATCHES = {"ir_sees_plants": _ir_sees_plants}
 
 
 def profile(name: str) -> CultivarProfile:
@@ -149,6 +201,9 @@ def _use(name: str) -> None:
     params.CULTIVARS["murano"] = profile(name)
     chosen = sim_params(name)
     robot.SimParams = lambda: chosen  # type: ignore[assignment]
+    for patch, on in CANDIDATES[name].get("patch", {}).items():
+        if on:
+            PATCHES[patch]()
 
 
 def _run(job: SceneJob) -> list[AttemptResult]:
