@@ -134,6 +134,11 @@ CANDIDATES: dict[str, dict[str, dict[str, object]]] = {
     "ir-sees-plants": {"patch": {"ir_sees_plants": True}},
     "ir-sees-plants_peduncle25-40": {"cultivar": {"peduncle_length": (0.025, 0.040)},
                                      "patch": {"ir_sees_plants": True}},
+    # round 11: how far a finger sinks into a berry before it stalls. A berry of contact
+    # stiffness k_b (0.5-3 N/mm, docs/simulator.md) lets a finger driven at 3 N in 1-6 mm;
+    # 2 mm is k_b = 1.5 N/mm
+    "penetration4": {"gripper": {"stall_penetration": 0.004}},
+    "penetration1": {"gripper": {"stall_penetration": 0.001}},
 }
 
 
