@@ -127,6 +127,15 @@ def test_two_arms_harvest_a_short_row_both_pick_and_keep_the_clearance() -> None
     (["evaluate", "--arms", "2", "--policy", "paper", "--policy", "none"],
      "give --policy once"),
     (["sim", "show", "--arms", "5"], "--arms: expected an integer 1..2, got 5"),
+    (["evaluate", "--arms", "2", "--arm-spacing", "0"],
+     "--arm-spacing: expected a finite number > 0 and <= 2, got 0.0"),
+    (["evaluate", "--arms", "2", "--arm-spacing", "1e300"],
+     "--arm-spacing: expected a finite number > 0 and <= 2, got 1e+300"),
+    (["evaluate", "--arms", "2", "--arm-spacing", "nan"], "--arm-spacing: expected a finite"),
+    (["evaluate", "--arms", "2", "--clearance", "-0.1"],
+     "--clearance: expected a finite number >= 0 and <= 2, got -0.1"),
+    (["evaluate", "--arm-spacing", "0.45"], "--arm-spacing and --clearance go with --arms 2"),
+    (["evaluate", "--clearance", "0.2", "--validate"], "go with --arms 2"),
 ])
 def test_bad_arms_arguments_are_one_line_and_exit_2(capsys, args, message) -> None:
     assert main(args) == 2
@@ -190,6 +199,22 @@ def test_evaluate_arms_2_prints_the_comparison_and_writes_results_json(tmp_path,
     assert f["time_ratio"] == pytest.approx(one["section_time_s"] / two["section_time_s"])
     assert [r["arms"] for r in data["rows"]["1"]] == [1]
     assert data["rows"]["2"][0]["clearance"]["violations"] == 0
+
+
+def test_evaluate_arms_2_takes_the_bases_spacing_and_the_clearance(tmp_path, capsys):
+    import json
+
+    cfg = tmp_path / "short.toml"
+    cfg.write_text("[harvest]\nmax_attempts = 1\n")
+    out = tmp_path / "out"
+    assert main(["--config", str(cfg), "evaluate", "--arms", "2", "--scenes", "1",
+                 "--first-seed", "8", "--cultivar", "malling_centenary", "--workers", "1",
+                 "--arm-spacing", "0.45", "--clearance", "0.3", "--out", str(out)]) == 0
+    assert "bases 0.45 m apart, clearance 0.30 m along the row" in capsys.readouterr().out
+    data = json.loads((out / "results.json").read_text())
+    assert data["simulator"]["arm_spacing"] == 0.45 and data["clearance"] == 0.3
+    assert data["simulator"]["row_digest"] == parameter_digest(RowLayout(2, 0.45).params())
+    assert data["simulator"]["row_digest"] != parameter_digest(RowLayout().params())
 
 
 def _row(seed: int, arms: int, picks: int, time: float, halves: list[float]) -> RowRun:

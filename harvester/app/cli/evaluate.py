@@ -11,6 +11,7 @@ from harvester.app.cli.options import (
     add_config,
     add_cultivar,
     add_int,
+    add_metres,
     add_policy,
     add_seed,
     add_workers,
@@ -40,6 +41,8 @@ def _evaluate(args: argparse.Namespace, config: Config) -> int:
         to_json,
     )
 
+    if args.arms == 1 and (args.arm_spacing is not None or args.clearance is not None):
+        raise UsageError("--arm-spacing and --clearance go with --arms 2")
     if args.validate:
         if args.arms != 1:
             raise UsageError("--validate compares one arm with the field: it takes no --arms")
@@ -75,8 +78,14 @@ def _evaluate_arms(args: argparse.Namespace, config: Config) -> int:
     comparison on stdout, ``results.json`` in ``--out``."""
     import json
 
-    from harvester.app.evaluation.arms import arms_json, format_arms, run_arms_evaluation
+    from harvester.app.evaluation.arms import (
+        CLEARANCE,
+        arms_json,
+        format_arms,
+        run_arms_evaluation,
+    )
     from harvester.app.progress import Progress
+    from sim_drivers.row import ARM_SPACING
 
     if args.policy and len(args.policy) > 1:
         raise UsageError("--arms 2 runs one policy: give --policy once")
@@ -87,13 +96,15 @@ def _evaluate_arms(args: argparse.Namespace, config: Config) -> int:
     workers = min(args.workers or default_workers(), 2 * len(seeds))
     print(f"evaluating one arm vs {args.arms} on {len(seeds)} {cultivar} rows (policy "
           f"{policy}) with {workers} workers ...", file=sys.stderr, flush=True)
+    row = {"clearance": CLEARANCE if args.clearance is None else args.clearance,
+           "arm_spacing": ARM_SPACING if args.arm_spacing is None else args.arm_spacing}
     with Progress(2 * len(seeds), "evaluate", "rows") as bar:
         runs = run_arms_evaluation(cultivar, seeds, policy, config, workers,
-                                   progress=lambda job, run: bar.update())
-    print(format_arms(cultivar, seeds, policy, runs))
+                                   progress=lambda job, run: bar.update(), **row)
+    print(format_arms(cultivar, seeds, policy, runs, **row))
     if out is not None:
         path = write_text(out / "results.json",
-                          json.dumps(arms_json(cultivar, seeds, policy, config, runs),
+                          json.dumps(arms_json(cultivar, seeds, policy, config, runs, **row),
                                      indent=1))
         print(f"results: {path}", file=sys.stderr)
     return 0
@@ -229,4 +240,10 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
             "time) for both, their ratio and the clearance violations (checked every "
             "control cycle); one --policy (default paper). Default 1: the policies' "
             "comparison")
+    add_metres(p, "--arm-spacing", lo=0.0, hi=2.0, strict=True, default=None,
+               help="with --arms 2: the arm bases' distance along the row, m (default 0.60; "
+               "the bench is longer by it, with the plants that fit)")
+    add_metres(p, "--clearance", hi=2.0, default=None,
+               help="with --arms 2: the coordinator's least distance along the row between "
+               "the two arms' working intervals, m (default 0.25)")
     p.set_defaults(func=_evaluate)

@@ -10,6 +10,7 @@ does any work, printed as one line by :func:`harvester.app.cli.main.main`.
 from __future__ import annotations
 
 import argparse
+import math
 import tempfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -66,6 +67,35 @@ class _Bounded(argparse.Action):
         if self.many:
             value = [*(getattr(namespace, self.dest, None) or []), value]
         setattr(namespace, self.dest, value)
+
+
+class _Metres(argparse.Action):
+    """Stores a float after checking it is finite, ``>= lo`` (``> lo`` when ``strict``)
+    and ``<= hi`` (else a :class:`UsageError` naming the option: one line); a value that
+    is not a number is argparse's error."""
+
+    def __init__(self, *args: Any, lo: float = 0.0, hi: float | None = None,
+                 strict: bool = False, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.lo, self.hi, self.strict = lo, hi, strict
+
+    def __call__(self, parser: Any, namespace: argparse.Namespace, value: Any,
+                 option: str | None = None) -> None:
+        low = value > self.lo if self.strict else value >= self.lo
+        if not (math.isfinite(value) and low and (self.hi is None or value <= self.hi)):
+            want = f"{'>' if self.strict else '>='} {self.lo:g}"
+            if self.hi is not None:
+                want += f" and <= {self.hi:g}"
+            raise UsageError(f"{option or self.dest}: expected a finite number {want}, "
+                             f"got {value}")
+        setattr(namespace, self.dest, value)
+
+
+def add_metres(p: argparse.ArgumentParser, *flags: str, lo: float = 0.0,
+               hi: float | None = None, strict: bool = False, **kwargs: Any) -> None:
+    """A length option [m], checked as :class:`_Metres` says."""
+    p.add_argument(*flags, type=float, action=_Metres, metavar="M", lo=lo, hi=hi,
+                   strict=strict, **kwargs)
 
 
 def check_int(name: str, value: int, lo: int | None = None, hi: int | None = None) -> int:

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import math
 import signal
 import threading
 from typing import Any
@@ -91,21 +90,9 @@ class LoggedCoordinator:
         return reply
 
 
-class _Metres(argparse.Action):
-    """Stores a float after checking it is finite and >= 0 (else a :class:`UsageError`
-    naming the option: one line); a value that is not a number is argparse's error."""
-
-    def __call__(self, parser: Any, namespace: argparse.Namespace, value: Any,
-                 option: str | None = None) -> None:
-        if not (math.isfinite(value) and value >= 0):
-            raise UsageError(f"{option or self.dest}: expected a finite number >= 0, "
-                             f"got {value}")
-        setattr(namespace, self.dest, value)
-
-
 def add_subcommands(sub: Any) -> None:
     """Add ``coordinator`` to the ``harvester`` subcommand parsers."""
-    from harvester.app.cli.options import add_config, add_int
+    from harvester.app.cli.options import add_config, add_int, add_metres
 
     p = sub.add_parser(
         "coordinator",
@@ -119,9 +106,9 @@ def add_subcommands(sub: Any) -> None:
     add_int(p, "--arms", lo=1, hi=64, default=2,
             help="arms on the row: no target is given before each has said what it sees "
                  "(default 2)")
-    p.add_argument("--clearance", type=float, action=_Metres, metavar="M",
-                   help="least distance along the row between two arms' working intervals, "
-                        "m (default: coordinator.clearance_m)")
+    add_metres(p, "--clearance",
+               help="least distance along the row between two arms' working intervals, m "
+                    "(default: coordinator.clearance_m)")
     p.add_argument("--endpoint", metavar="ENDPOINT",
                    help="Zenoh endpoint to listen on (default: coordinator.endpoint)")
     p.set_defaults(func=_coordinator_command)

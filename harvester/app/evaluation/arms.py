@@ -105,9 +105,9 @@ def run_row(job: RowJob) -> RowRun:
     from harvester.app.coordinator.client import ArmClient
     from harvester.app.coordinator.core import Rules
     from harvester.app.coordinator.service import Coordinator
-    from sim_drivers.row import RowLayout, SimRow
+    from sim_drivers.row import SimRow
 
-    layout = RowLayout(arms=2) if job.arm_spacing is None else RowLayout(2, job.arm_spacing)
+    layout = _layout(job.arm_spacing)
     configs = arm_configs(job.config, layout.arms)
     row = SimRow(job.seed, job.cultivar, layout, configs)
     with tempfile.TemporaryDirectory(prefix="harvester-arms-") as tmp:
@@ -219,11 +219,11 @@ def _run_quiet(job: RowJob) -> RowRun:
 def run_arms_evaluation(
     cultivar: str, seeds: Sequence[int], policy: str, config: Config, workers: int = 1,
     progress: Callable[[RowJob, RowRun], None] | None = None,
-    clearance: float = CLEARANCE,
+    clearance: float = CLEARANCE, arm_spacing: float | None = None,
 ) -> dict[int, list[RowRun]]:
-    """Every seed's row with one arm and with two; the runs per number of arms (seed
-    order)."""
-    jobs = [RowJob(cultivar, int(s), policy, arms, config, clearance)
+    """Every seed's row with one arm and with two (bases ``arm_spacing`` apart; ``None``:
+    :data:`sim_drivers.row.ARM_SPACING`); the runs per number of arms (seed order)."""
+    jobs = [RowJob(cultivar, int(s), policy, arms, config, clearance, arm_spacing)
             for s in seeds for arms in (1, 2)]
     results: dict[int, RowRun] = {}
 
@@ -314,20 +314,28 @@ def time_ratio_cap(one_arm: Sequence[RowRun]) -> float | None:
     return total / longer if longer > 0 else None
 
 
-def format_arms(cultivar: str, seeds: Sequence[int], policy: str,
-                runs: dict[int, list[RowRun]], clearance: float = CLEARANCE) -> str:
-    """The comparison for a person: one line per row, then the totals."""
+def _layout(arm_spacing: float | None) -> Any:
+    """The two-arm row, its bases ``arm_spacing`` apart (``None``: the default)."""
     from sim_drivers.row import RowLayout
+
+    return RowLayout() if arm_spacing is None else RowLayout(2, arm_spacing)
+
+
+def format_arms(cultivar: str, seeds: Sequence[int], policy: str,
+                runs: dict[int, list[RowRun]], clearance: float = CLEARANCE,
+                arm_spacing: float | None = None) -> str:
+    """The comparison for a person: one line per row, then the totals."""
     from sim_drivers.version import SIM_VERSION, parameter_digest
 
     f = figures(runs)
-    digest = parameter_digest(RowLayout().params())
+    layout = _layout(arm_spacing)
+    digest = parameter_digest(layout.params())
     lines = [
         f"One arm vs two on {len(seeds)} seeded {cultivar} rows (seeds {seeds[0]}..{seeds[-1]}, "
         f"policy {policy}; simulator version {SIM_VERSION}, two-arm bench parameters "
         f"{digest}). Picks per minute = picks / the section's simulated time; one arm "
-        "harvests from both bases in turn, two arms at once; clearance "
-        f"{clearance:.2f} m along the row.",
+        "harvests from both bases in turn, two arms at once; bases "
+        f"{layout.arm_spacing:.2f} m apart, clearance {clearance:.2f} m along the row.",
         "",
         "| seed | one arm: picks | time | picks/min | two arms: picks | time | picks/min "
         "| hand-overs | violations | closest along the row |",
@@ -368,13 +376,13 @@ def format_arms(cultivar: str, seeds: Sequence[int], policy: str,
 
 
 def arms_json(cultivar: str, seeds: Sequence[int], policy: str, config: Config,
-              runs: dict[int, list[RowRun]], clearance: float = CLEARANCE) -> dict[str, Any]:
+              runs: dict[int, list[RowRun]], clearance: float = CLEARANCE,
+              arm_spacing: float | None = None) -> dict[str, Any]:
     """Everything needed to repeat the comparison (``results.json``)."""
     from harvester.config import config_to_toml
-    from sim_drivers.row import RowLayout
     from sim_drivers.version import describe, parameter_digest
 
-    layout = RowLayout()
+    layout = _layout(arm_spacing)
     return {
         "schema": 1,
         "kind": "arms",
