@@ -172,19 +172,25 @@ def test_two_arms_over_zenoh_sessions_give_the_same_harvest_as_in_process() -> N
     assert wire.clearance["violations"] == 0
 
 
-def test_evaluate_arms_2_prints_the_comparison_and_writes_results_json(tmp_path, capsys):
+def _evaluate_row_8(tmp_path, attempts: int, *extra: str) -> dict:
+    """``harvester evaluate --arms 2`` on malling_centenary seed 8 (``attempts`` per
+    harvest, ``extra`` options); its ``results.json``."""
     import json
 
     cfg = tmp_path / "short.toml"
-    cfg.write_text("[harvest]\nmax_attempts = 2\n")
+    cfg.write_text(f"[harvest]\nmax_attempts = {attempts}\n")
     out = tmp_path / "out"
     assert main(["--config", str(cfg), "evaluate", "--arms", "2", "--scenes", "1",
                  "--first-seed", "8", "--cultivar", "malling_centenary", "--workers", "1",
-                 "--out", str(out)]) == 0
+                 *extra, "--out", str(out)]) == 0
+    return json.loads((out / "results.json").read_text())
+
+
+def test_evaluate_arms_2_prints_the_comparison_and_writes_results_json(tmp_path, capsys):
+    data = _evaluate_row_8(tmp_path, 2)
     text = capsys.readouterr().out
     assert "One arm vs two on 1 seeded malling_centenary rows (seeds 8..8" in text
     assert "two arms / one arm:" in text and "clearance violations: 0 in" in text
-    data = json.loads((out / "results.json").read_text())
     assert data["kind"] == "arms" and data["seeds"] == [8]
     assert data["simulator"]["digest"] == describe()["digest"]
     assert data["simulator"]["row_digest"] == parameter_digest(RowLayout().params())
@@ -202,16 +208,8 @@ def test_evaluate_arms_2_prints_the_comparison_and_writes_results_json(tmp_path,
 
 
 def test_evaluate_arms_2_takes_the_bases_spacing_and_the_clearance(tmp_path, capsys):
-    import json
-
-    cfg = tmp_path / "short.toml"
-    cfg.write_text("[harvest]\nmax_attempts = 1\n")
-    out = tmp_path / "out"
-    assert main(["--config", str(cfg), "evaluate", "--arms", "2", "--scenes", "1",
-                 "--first-seed", "8", "--cultivar", "malling_centenary", "--workers", "1",
-                 "--arm-spacing", "0.45", "--clearance", "0.3", "--out", str(out)]) == 0
+    data = _evaluate_row_8(tmp_path, 1, "--arm-spacing", "0.45", "--clearance", "0.3")
     assert "bases 0.45 m apart, clearance 0.30 m along the row" in capsys.readouterr().out
-    data = json.loads((out / "results.json").read_text())
     assert data["simulator"]["arm_spacing"] == 0.45 and data["clearance"] == 0.3
     assert data["simulator"]["row_digest"] == parameter_digest(RowLayout(2, 0.45).params())
     assert data["simulator"]["row_digest"] != parameter_digest(RowLayout().params())
