@@ -182,7 +182,8 @@ def test_the_table_names_the_simulator_the_subset_and_the_verdict() -> None:
     text = format_validation(report)
     assert "simulator (version 7, parameters 0123456789abcdef)" in text
     assert "murano/none n=5 of 6" in text and "at least one obstacle" in text
-    assert "seeds 10001..10002." in text and "not fresh" not in text
+    assert "seeds 10001..10002; attempts graded from the ground truth" in text
+    assert "not fresh" not in text
     assert ("| murano | none | success_whole | 22.2 % | 20.0 % | 1/5 | "
             f"{pct(1, 5)[0]:.1f}-{pct(1, 5)[1]:.1f} % | ±6 | yes | - |") in text
     assert "| murano | paper | success_top | 75.5 % | 0.0 % | 0/2 | 0.0-" in text

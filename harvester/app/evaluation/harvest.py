@@ -2,10 +2,12 @@
 same seeded scenes (``harvester evaluate``).
 
 Each (scene, policy) pair is one harvest of the whole plant section (``run_harvest`` on the
-``sim`` backend, as ``harvester run`` does), in its own worker process. What is scored comes
-from the attempt records, plus the simulator's ground truth for damage: per attempt, the
-non-target berries the gripper damaged (:class:`sim_drivers.params.DamageModel`: a force
-of 2 N or more held for 20 ms).
+``sim`` backend, as ``harvester run`` does), in its own worker process. Each attempt is
+graded from its record corrected by the simulator's ground truth, as the field's observers
+graded theirs (:mod:`harvester.app.evaluation.grading`: a neighbour cut with the target is
+a failure, a failure belongs to the layer its caught obstacle started in), and its damage
+counted: the non-target berries the gripper damaged (:class:`sim_drivers.params.DamageModel`:
+a force of 2 N or more held for 20 ms) or cut.
 
 Rates follow the paper (sec. 3.3.2): a stage's success rate counts only the attempts with
 obstacles in that stage that reached it; the whole-process rate counts every attempt; the
@@ -28,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from harvester.app.evaluation.field import PAPER_FIGURES
+from harvester.app.evaluation.grading import GRADING_TEXT, GRADING_VERSION
 from harvester.config import Config
 from harvester.records import AttemptImage, AttemptRecord
 from harvester.stages import SEPARATION_STAGES
@@ -91,28 +94,46 @@ def _run_logged(job: SceneJob, log_dir: str | None) -> list[AttemptResult]:
 
 
 def _run_scene(job: SceneJob) -> list[AttemptResult]:
-    """One harvest (in a worker process); its attempts, scored."""
+    """One harvest (in a worker process); its attempts, graded from the ground truth
+    (:mod:`harvester.app.evaluation.grading`)."""
     from harvester.app.compose import run_harvest
+    from harvester.app.evaluation.grading import Truth, grade, origin_layer
     from harvester.app.report import stage_obstacles
     from harvester.records import AttemptStore, Outcome
 
     config = job.config
     damage: dict[int, int] = {}
+    truths: dict[int, Truth] = {}
     current: dict[str, Any] = {}
 
     def close_attempt(robot: Any) -> None:
-        if "record" in current:
-            damage[current.pop("record")] = len(robot.truth.damaged(current.pop("target")))
+        if "record" not in current:
+            return
+        truth = robot.truth
+        target = current.pop("target")
+        cut = tuple(truth.cut()[current.pop("cut_before"):])
+        flowers = {b.id for b in robot.world.scene.berries if b.is_flower}
+        # A berry cut with the target is destroyed: damaged, whatever force it felt.
+        hurt = set(truth.damaged(target)) | {i for i in cut if i != target and i not in flowers}
+        record_id = current.pop("record")
+        damage[record_id] = len(hurt)
+        truths[record_id] = Truth(target, cut, current.pop("caught", ()), current.pop("origin"))
 
     def on_enter(state: str, ctx: Any) -> None:
         robot = ctx.devices.simulator
         if state == "align" and ctx.attempt is not None:
             close_attempt(robot)
             pos = robot.truth.berry_positions()
-            centre = ctx.attempt.target.centre
-            current["target"] = min(pos, key=lambda i: float(np.linalg.norm(pos[i] - centre)))
+            target = ctx.attempt.target
+            current["target"] = min(
+                pos, key=lambda i: float(np.linalg.norm(pos[i] - target.centre)))
             current["record"] = ctx.attempt.record_id
+            current["cut_before"] = len(robot.truth.cut())
+            bottom, top = float(target.box.lo[2]), float(target.box.hi[2])
+            current["origin"] = {i: origin_layer(float(p[2]), bottom, top) for i, p in pos.items()}
             robot.truth.reset_hits()
+        elif state == "cut" and "record" in current:
+            current["caught"] = tuple(robot.truth.inside_gripper())
         elif state in ("detect", "fault"):
             close_attempt(robot)
 
@@ -127,15 +148,19 @@ def _run_scene(job: SceneJob) -> list[AttemptResult]:
             images = {rec.id: store.image(rec.id) for rec in records}
     out = []
     for rec in records:
+        g = grade(
+            rec.outcome is Outcome.SUCCESS, rec.failure_reason, rec.failure_stage,
+            {s: rec.stages[s].outcome is Outcome.SUCCESS for s in STAGES if s in rec.stages},
+            truths.get(rec.id),
+        )
         out.append(AttemptResult(
             seed=job.seed,
             policy=job.policy,
-            success=rec.outcome is Outcome.SUCCESS,
-            failure_reason=rec.failure_reason,
-            failure_stage=rec.failure_stage,
+            success=g.success,
+            failure_reason=g.failure_reason,
+            failure_stage=g.failure_stage,
             obstacles=stage_obstacles(rec),
-            stage_success={s: rec.stages[s].outcome is Outcome.SUCCESS
-                           for s in STAGES if s in rec.stages},
+            stage_success=g.stage_success,
             manipulation_time_s=float(rec.manipulation_time_s or 0.0),
             damaged=damage.get(rec.id, 0),
             record=rec,
@@ -272,7 +297,7 @@ def format_comparison(cultivar: str, seeds: Sequence[int],
     lines = [
         f"Simulated harvest of {len(seeds)} seeded {cultivar} scenes "
         f"(seeds {seeds[0]}..{seeds[-1]}; simulator version {sim['version']}, parameters "
-        f"{sim['digest']}). These are simulation results; the paper's "
+        f"{sim['digest']}; {GRADING_TEXT}). These are simulation results; the paper's "
         "figures are field results (Xiong, Ge, From 2020, sec. 3.3).",
         "",
         head,
@@ -331,6 +356,7 @@ def to_json(cultivar: str, seeds: Sequence[int], config: Config,
         "schema": 1,
         "note": "simulation results; the paper's figures are field results",
         "simulator": describe(),
+        "grading": GRADING_VERSION,
         "cultivar": cultivar,
         "seeds": [int(s) for s in seeds],
         "config": config_to_toml(config),

@@ -32,6 +32,7 @@ from harvester.app.evaluation.field import (
     is_rate,
     tolerance,
 )
+from harvester.app.evaluation.grading import GRADING_TEXT, GRADING_VERSION
 from harvester.app.evaluation.harvest import STAGES, AttemptResult, stage_attempts
 from harvester.app.stats import wilson
 
@@ -243,8 +244,8 @@ def format_validation(report: ValidationReport) -> str:
         f"Validation of the simulator (version {sim['version']}, parameters "
         f"{sim['digest']}) against the paper's field figures (Xiong, Ge, From 2020, "
         f"Fig. 12 and Table 1; {FIELD_ATTEMPTS} field attempts per setting), on "
-        f"{len(report.seeds)} scenes per setting, {_seeds_text(report.seeds)}. Simulation "
-        "results; the paper's are field results.",
+        f"{len(report.seeds)} scenes per setting, {_seeds_text(report.seeds)}; "
+        f"{GRADING_TEXT}. Simulation results; the paper's are field results.",
         "The paper used only targets with obstacles: the whole-process rate and the "
         "Table 1 means count only the attempts with at least one obstacle "
         f"({counted}); a stage's rate and means count the attempts with obstacles in "
@@ -267,6 +268,7 @@ def to_json(report: ValidationReport) -> dict[str, Any]:
         "schema": 1,
         "note": "simulation results against the paper's field results",
         "simulator": report.simulator,
+        "grading": GRADING_VERSION,
         "seeds": list(report.seeds),
         "field_attempts": FIELD_ATTEMPTS,
         "counts": [asdict(c) for c in report.counts],
