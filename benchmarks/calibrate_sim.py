@@ -139,6 +139,16 @@ CANDIDATES: dict[str, dict[str, dict[str, object]]] = {
     # 2 mm is k_b = 1.5 N/mm
     "penetration4": {"gripper": {"stall_penetration": 0.004}},
     "penetration1": {"gripper": {"stall_penetration": 0.001}},
+    # round 12, with the evaluation grading each attempt from the ground truth the way
+    # the field's observers did (harvester/app/evaluation/grading.py: a neighbour cut with
+    # the target is a failure; a failure belongs to the layer its caught obstacle started
+    # in): peduncle lengths between version 2's 20-50 mm and round 6's 25-40 mm, and round
+    # 6's with more of the small flowers the paper names for murano
+    "peduncle25-45": {"cultivar": {"peduncle_length": (0.025, 0.045)}},
+    "peduncle22-42": {"cultivar": {"peduncle_length": (0.022, 0.042)}},
+    "peduncle20-40": {"cultivar": {"peduncle_length": (0.020, 0.040)}},
+    "peduncle25-40_flowers1-3": {"cultivar": {"peduncle_length": (0.025, 0.040),
+                                              "flowers_per_truss": (1, 3)}},
 }
 
 

@@ -16,8 +16,10 @@ from sim_drivers.robot import SimRobot
 #: The seeds ``train-detector --sim N`` trains on start here (the perception accuracy seeds
 #: 7000-7049 and the detector comparison seeds stay out of training).
 TRAIN_SEED0 = 100_000
-#: Held-out seeds of the detector comparison.
-HELDOUT_SEEDS: tuple[int, ...] = tuple(range(9000, 9040))
+#: Held-out seeds of the detector comparison: 60 frames, enough for 30 or more partly
+#: occluded berries (simulator version 3's murano clusters have fewer than version 2's,
+#: whose 40 frames 9000-9039 sufficed).
+HELDOUT_SEEDS: tuple[int, ...] = tuple(range(9000, 9060))
 
 CULTIVARS = ("murano", "malling_centenary")
 

@@ -142,14 +142,17 @@ class CultivarProfile:
 #: ``benchmarks/calibrate_sim.py``, candidate "spread-narrow_trusses2-3", on training seeds
 #: 1-30 against the field's no-separation test; docs/simulator.md): neither has a
 #: published value, both lie inside their plausible ranges (1-4 trusses in fruit at once;
-#: 0-0.8 rad, heavy berries on short peduncles hang close to vertical).
+#: 0-0.8 rad, heavy berries on short peduncles hang close to vertical). ``peduncle_length``
+#: is calibrated too (version 3, candidate "peduncle25-45", the same seeds and target, with
+#: attempts graded from the ground truth): 25-45 mm, inside its plausible 20-60 mm
+#: (the paper: "short peduncles"; no published numbers).
 MURANO = CultivarProfile(
     name="murano",
     trusses_per_plant=(2, 3),
     berries_per_truss=(4, 7),
     flowers_per_truss=(0, 2),
     nodes_per_truss=(1, 2),
-    peduncle_length=(0.020, 0.050),
+    peduncle_length=(0.025, 0.045),
     peduncle_spread=(0.05, 0.40),
     stem_drop=(0.14, 0.26),
     overhang=(0.08, 0.13),

@@ -81,8 +81,8 @@ def test_evaluate_on_a_few_scenes_matches_the_records(tmp_path, capsys) -> None:
         assert 1 <= len(rows) <= 4
         f = aggregate(rows)
         assert f["successes"] == sum(a.success for a in rows)
-        for stage in ("bottom", "central", "top"):
-            with_obs = [a for a in rows if a.obstacles[stage] > 0]
+        for stage in ("bottom", "central", "top"):  # with obstacles there, and reached
+            with_obs = [a for a in rows if a.obstacles[stage] > 0 and stage in a.stage_success]
             assert f["stages"][stage]["attempts"] == len(with_obs)
         failed = [a for a in rows if not a.success]
         assert sum(sum(r.values()) for r in f["failure_reasons"].values()) == len(failed)
@@ -108,3 +108,19 @@ def test_evaluate_on_a_few_scenes_matches_the_records(tmp_path, capsys) -> None:
     assert "http" not in page
     pictures = sorted(p.name for p in (tmp_path / "out" / "attempts").iterdir())
     assert all(f"attempts/{name}" in page for name in pictures)
+
+
+@pytest.mark.slow
+def test_a_neighbour_cut_with_the_target_is_graded_a_failure_in_simulation() -> None:
+    """Murano seed 23 (simulator version 3), no separation: one attempt cuts a body that
+    came into the cup with the target. The controller records a success; the evaluation
+    grades it as the field's observers would (harvester/app/evaluation/grading.py)."""
+    from harvester.records import Outcome
+
+    rows = run_evaluation("murano", [23], ["none"], Config())["none"]
+    regraded = [a for a in rows if a.record is not None and a.record.outcome is Outcome.SUCCESS
+                and not a.success]
+    assert [(a.failure_reason, a.failure_stage) for a in regraded] == [("obstacle_cut", "top")]
+    assert regraded[0].stage_success == {"bottom": True, "central": True, "top": False}
+    assert all(a.success == (a.record is not None and a.record.outcome is Outcome.SUCCESS)
+               for a in rows if a not in regraded)
