@@ -212,6 +212,20 @@ def test_evaluation_page_links_its_larger_views(db, tmp_path):
     assert len(text) < 400_000  # thumbnails only in the page
 
 
+def test_an_evaluation_card_shows_the_grade_and_what_the_controller_recorded(db, tmp_path):
+    import dataclasses
+
+    attempts = _results(db)
+    clean = next(a for a in attempts["none"] if a.success)
+    regraded = dataclasses.replace(clean, success=False, failure_reason="obstacle_cut",
+                                   failure_stage="central")
+    attempts = {"none": [regraded]}
+    page = write_evaluation(tmp_path, "murano", [7], {"none": aggregate([regraded])}, attempts)
+    text = page.read_text()
+    assert "obstacle_cut" in text and "the controller recorded success" in text
+    assert "attempts graded from the ground truth" in text
+
+
 # --------------------------------------------------------------------------------------
 # A real browser
 # --------------------------------------------------------------------------------------

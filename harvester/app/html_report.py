@@ -158,6 +158,22 @@ def record_card(record: AttemptRecord, image: AttemptImage | None, key: str, tit
     )
 
 
+def graded_card(card: Card, graded: Any) -> Card:
+    """An evaluation's card shows the attempt as graded (``AttemptResult``, from the ground
+    truth: :mod:`harvester.app.evaluation.grading`); where that differs from the record,
+    the detail says what the controller recorded."""
+    outcome = "success" if graded.success else "failure"
+    if (outcome, graded.failure_stage, graded.failure_reason) == (
+            card.outcome, card.stage, card.reason):
+        return card
+    said = f"the controller recorded {card.outcome}"
+    if card.reason:
+        said += f" ({card.stage}: {card.reason})"
+    detail = said if not card.detail else f"{said}; {card.detail}"
+    return replace(card, outcome=outcome, stage=graded.failure_stage,
+                   reason=graded.failure_reason, detail=detail[:300])
+
+
 def path_plot(record: AttemptRecord) -> bytes | None:
     """The attempt's path plot as PNG, or ``None`` when there is nothing to draw."""
     from harvester.app.plot import PlotError, attempt_png
@@ -438,6 +454,7 @@ def write_evaluation(out: Path, cultivar: str, seeds: Sequence[int],
     from concurrent.futures import ProcessPoolExecutor
 
     from harvester.app.charts import png_bytes
+    from harvester.app.evaluation.grading import GRADING_TEXT
     from harvester.app.evaluation.harvest import PAPER_FIGURES, draw_comparison
 
     folder = out / "attempts"
@@ -456,8 +473,8 @@ def write_evaluation(out: Path, cultivar: str, seeds: Sequence[int],
             continue
         key = anchor(policy, f"s{a.seed}", f"a{a.record.id}")
         plot = next(plots)
-        card = record_card(a.record, a.image, key, f"seed {a.seed}, attempt {a.record.id}",
-                           plot)
+        card = graded_card(record_card(a.record, a.image, key,
+                                       f"seed {a.seed}, attempt {a.record.id}", plot), a)
         links = {}
         if a.image is not None:
             links["image_href"] = _write_bytes(folder / f"{key}-cam.jpg", a.image.jpeg)
@@ -473,7 +490,7 @@ def write_evaluation(out: Path, cultivar: str, seeds: Sequence[int],
     sim = describe()
     summary = [f"Simulated harvest of {len(seeds)} seeded {cultivar} scenes (seeds "
                f"{seeds[0]}..{seeds[-1]}; simulator version {sim['version']}, parameters "
-               f"{sim['digest']}). Simulation results; the paper's figures are field "
-               "results (Xiong, Ge, From 2020, sec. 3.3)."]
+               f"{sim['digest']}; {GRADING_TEXT}). Simulation results; the paper's "
+               "figures are field results (Xiong, Ge, From 2020, sec. 3.3)."]
     text = page(f"harvester evaluate: {cultivar}", summary, columns, chart)
     return _write(out / "index.html", text, "--out")
