@@ -158,11 +158,11 @@ def test_out_of_range_integers_are_one_line(capsys, argv, message):
 
 
 def test_more_held_out_frames_than_there_are_is_one_line(capsys):
-    assert "--frames: expected an integer 1..40, got 41" in one_line(
-        capsys, ["sim", "detectors", "--frames", "41"]
+    assert "--frames: expected an integer 1..60, got 61" in one_line(
+        capsys, ["sim", "detectors", "--frames", "61"]
     )
-    assert "--heldout: expected an integer 0..40, got 41" in one_line(
-        capsys, ["train-detector", "--sim", "1", "--heldout", "41"]
+    assert "--heldout: expected an integer 0..60, got 61" in one_line(
+        capsys, ["train-detector", "--sim", "1", "--heldout", "61"]
     )
 
 
