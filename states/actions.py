@@ -119,12 +119,16 @@ def wait_for(
     """Poll the gripper until ``done(reading)`` or ``timeout`` seconds pass; the last
     reading either way."""
     dev = ctx.devices
-    deadline = dev.clock() + timeout
-    reading = dev.gripper.read()
-    while not done(reading) and dev.clock() < deadline:
-        dev.sleep(period)
+    was = ctx.phases.enter("sensor_wait", dev.clock())
+    try:
+        deadline = dev.clock() + timeout
         reading = dev.gripper.read()
-        check_gripper(reading)
+        while not done(reading) and dev.clock() < deadline:
+            dev.sleep(period)
+            reading = dev.gripper.read()
+            check_gripper(reading)
+    finally:
+        ctx.phases.enter(was, dev.clock())
     return reading
 
 

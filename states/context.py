@@ -18,6 +18,7 @@ from harvester.perception.detector import Detector
 from harvester.perception.pipeline import Target, make_detector
 from harvester.planning.separation import SeparationPlan
 from harvester.records import AttemptStore, FailureReason, Outcome
+from states.phases import PhaseClock
 from states.policies import Policy
 
 #: What a :attr:`Context.chooser` returns to have ``detect`` capture and choose again.
@@ -100,6 +101,8 @@ class Context:
     #: target, ``None`` (nothing left for this arm: the run finishes) or :data:`AGAIN`
     #: (it has waited; ``detect`` looks again). ``None`` here: the lowest candidate.
     chooser: Callable[[Context, list[Target]], Target | str | None] | None = None
+    #: Where the current attempt's time goes (``states.phases``), taken with its record.
+    phases: PhaseClock = field(default_factory=PhaseClock)
 
     @classmethod
     def create(

@@ -39,6 +39,7 @@ from harvester.records import FailureReason
 from states import abort, align, cut, detect, fault, idle, interrupted, retreat, separate
 from states.actions import StopRequested, abort_reason
 from states.context import Context
+from states.phases import PHASE_OF
 
 
 class _State(Tags, NestedState):
@@ -206,6 +207,9 @@ class HarvestMachine:
         ctx = self.ctx
         work = STAGES.get(state)
         try:
+            # the hook's time (a debug step, a daemon's pause) counts in the state's phase,
+            # as it counts in the manipulation time
+            ctx.phases.enter(PHASE_OF.get(state), ctx.devices.clock())
             if self.on_enter is not None:
                 self.on_enter(state, ctx)
             if work is None:

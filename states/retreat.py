@@ -39,7 +39,9 @@ def finish(ctx: Context, success: bool) -> None:
     )
     if stage in ("bottom", "central", "top"):
         record(ctx, stage, Outcome.FAILURE, reason=reason.value if reason else None)
-    record(ctx, "whole", Outcome.SUCCESS if success else Outcome.FAILURE)
+    # where the attempt's time went (``states.phases``): detect and the manipulation time
+    record(ctx, "whole", Outcome.SUCCESS if success else Outcome.FAILURE,
+           phases=ctx.phases.take(ctx.devices.clock()))
     ctx.results.append(
         AttemptSummary(
             record_id=attempt.record_id,

@@ -19,9 +19,11 @@ import numpy as np
 import pytest
 
 from harvester.app.compose import run_harvest
+from harvester.app.report import phase_times
 from harvester.config import Config
 from harvester.planning.separation import plan_separation
 from harvester.records import AttemptRecord, AttemptStore, Outcome
+from harvester.stages import PHASES
 from sim_drivers.robot import SimRobot
 
 pytestmark = pytest.mark.slow
@@ -88,6 +90,14 @@ def assert_recorded(run: Run) -> None:
         assert rec.ended_at is not None and rec.manipulation_time_s is not None
         assert rec.stages["whole"].outcome is rec.outcome
         assert rec.occupancy is not None and np.asarray(rec.occupancy).shape == (4, 3, 3)
+        # where the time went: every phase known and not negative, and the phases after
+        # detection add up to the manipulation time (the clock is the simulator's)
+        phases = phase_times(rec)
+        assert phases is not None and set(phases) <= set(PHASES)
+        assert all(v >= 0 for v in phases.values())
+        assert phases.get("align", 0.0) > 0
+        after = sum(v for k, v in phases.items() if k != "detect")
+        assert after == pytest.approx(rec.manipulation_time_s, abs=1e-9)
         if rec.outcome is Outcome.SUCCESS:
             assert rec.failure_reason is None
             assert all(rec.stages[s].outcome is Outcome.SUCCESS for s in ("bottom", "central",
@@ -120,6 +130,9 @@ def test_an_isolated_berry_is_picked_with_straight_moves(tmp_path: Path) -> None
     np.testing.assert_allclose(xy, np.broadcast_to(xy[0], xy.shape), atol=1e-9)  # vertical
     assert run.robot.truth.cut() == [target_id(run.robot)]
     assert_recorded(run)
+    phases = phase_times(run.records[0])
+    assert phases is not None and "top" not in phases  # no drag planned, none timed
+    assert phases["bottom"] > 0 and phases["central"] > 0
 
 
 def test_an_obstacle_below_triggers_the_push_the_planner_chose(tmp_path: Path) -> None:
@@ -162,6 +175,10 @@ def test_an_obstacle_above_triggers_drag_and_push_back(tmp_path: Path) -> None:
     assert run.summary["failure_reasons"] == {"fingers_not_closed": 1}
     assert run.robot.truth.cut() == []  # the cutter does not cut with a finger held open
     assert_recorded(run)
+    phases = phase_times(rec)
+    assert phases is not None and phases["top"] > 0  # the drag and the push-back, timed
+    # the stalled close waited out the whole sensor timeout
+    assert phases["sensor_wait"] >= Config().harvest.sensor_timeout_s
     straight = harvest(tmp_path, policy="none", scenario="obstacle_above")
     assert straight.summary["failure_reasons"] == {"fingers_not_closed": 1}
     assert "separate.drag" not in straight.states

@@ -16,6 +16,11 @@ From the attempts in the database (DESIGN.md sec. 6), the figures of Xiong, Ge a
 * Table 2, failure reasons by the stage they happened in (``before`` manipulation,
   ``bottom``, ``central``, ``top``, and ``whole`` for the controller and hardware), each
   with its share of that stage's failures and the paper's category where there is one.
+* The time budget: the mean seconds per attempt in each phase
+  (:data:`harvester.stages.PHASES`: detect, align, the three stages, cut, retreat and
+  delivery, sensor waits) for failure and success cases, from the phases each attempt's
+  ``whole`` record keeps (a phase an attempt did not go through counts 0 s; records made
+  before the phases were kept are left out of it).
 
 Attempts that did not finish (``interrupted`` by a stop, a crash or a power loss, or still
 ``in_progress``) are counted apart and left out of every rate and average.
@@ -23,6 +28,7 @@ Attempts that did not finish (``interrupted`` by a stop, a crash or a power loss
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from collections.abc import Iterable
 from pathlib import Path
@@ -34,7 +40,7 @@ from harvester.app.stats import interval_text, wilson
 from harvester.errors import DataError
 from harvester.perception.roi import stage_obstacles as roi_stage_obstacles
 from harvester.records import AttemptRecord, AttemptStore, FailureReason, Outcome
-from harvester.stages import FAILURE_STAGES, SEPARATION_STAGES
+from harvester.stages import FAILURE_STAGES, PHASES, SEPARATION_STAGES
 
 #: Version of the ``harvester report --json`` object.
 REPORT_SCHEMA = 1
@@ -61,6 +67,51 @@ def stage_obstacles(record: AttemptRecord) -> dict[str, int]:
         if occ.shape == (4, 3, 3):
             return roi_stage_obstacles(occ)
     return {s: (record.stages[s].obstacles if s in record.stages else 0) for s in STAGES}
+
+
+def phase_times(record: AttemptRecord) -> dict[str, float] | None:
+    """Seconds per phase of one attempt (its ``whole`` record's ``phases``); ``None`` for a
+    record without them (made before they were kept, or not finished)."""
+    whole = record.stages.get("whole")
+    detail = None if whole is None else whole.detail
+    raw = detail.get("phases") if isinstance(detail, dict) else None
+    if not isinstance(raw, dict):
+        return None
+    out = {}
+    for name, value in raw.items():
+        number = isinstance(value, int | float) and not isinstance(value, bool)
+        if name in PHASES and number and math.isfinite(value) and value >= 0:
+            out[name] = float(value)
+    return out
+
+
+def phase_means(
+    attempts: Iterable[tuple[bool, dict[str, float] | None]],
+) -> dict[str, Any]:
+    """The time budget of ``(success, phases)`` pairs: for ``"success"`` and ``"failure"``,
+    ``attempts`` (those with phases) and the mean seconds of each phase and their ``total``
+    (a phase an attempt did not go through counts 0 s; ``None`` without attempts)."""
+    groups: dict[str, list[dict[str, float]]] = {"success": [], "failure": []}
+    for success, phases in attempts:
+        if phases is not None:
+            groups["success" if success else "failure"].append(phases)
+    out: dict[str, Any] = {}
+    for case, group in groups.items():
+        means = {p: _mean([g.get(p, 0.0) for g in group]) for p in PHASES}
+        means["total"] = _mean([sum(g.get(p, 0.0) for p in PHASES) for g in group])
+        out[case] = {"attempts": len(group), "mean_s": means}
+    return out
+
+
+def format_phases(budget: dict[str, Any], indent: str = "  ") -> list[str]:
+    """The time budget as text lines: one row per phase, failure and success columns."""
+    f, s = budget["failure"], budget["success"]
+    lines = [f"{indent}{'phase, s':<26s} {'failure cases':>14s} {'success cases':>14s}"]
+    for name in (*PHASES, "total"):
+        lines.append(f"{indent}{name:<26s} {_num(f['mean_s'][name], '.2f'):>14s} "
+                     f"{_num(s['mean_s'][name], '.2f'):>14s}")
+    lines.append(f"{indent}{'attempts':<26s} {f['attempts']:>14d} {s['attempts']:>14d}")
+    return lines
 
 
 def _mean(values: list[float]) -> float | None:
@@ -140,6 +191,8 @@ def compute(records: Iterable[AttemptRecord]) -> dict[str, Any]:
         "success_rates": rates,
         "mean_obstacles": table1,
         "mean_manipulation_time_s": {"failure": times(failed), "success": times(picked)},
+        "mean_phase_time_s": phase_means(
+            (r.outcome is Outcome.SUCCESS, phase_times(r)) for r in finished),
         "failure_reasons": reasons,
     }
 
@@ -207,6 +260,10 @@ def format_report(rep: dict[str, Any], title: str = "harvest report") -> str:
     out.append(
         f"  {'manipulation time, s':<26s} {_num(t['failure']):>14s} {_num(t['success']):>14s}"
     )
+    out.append("")
+    out.append("Time per phase (mean seconds per attempt; detect counts from the attempt "
+               "before)")
+    out.extend(format_phases(rep["mean_phase_time_s"]))
     out.append("")
     out.append("Failure reasons by stage (Table 2)")
     any_failure = False

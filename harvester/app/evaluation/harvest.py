@@ -31,9 +31,10 @@ import numpy as np
 
 from harvester.app.evaluation.field import PAPER_FIGURES
 from harvester.app.evaluation.grading import GRADING_TEXT, GRADING_VERSION
+from harvester.app.report import phase_means
 from harvester.config import Config
 from harvester.records import AttemptImage, AttemptRecord
-from harvester.stages import SEPARATION_STAGES
+from harvester.stages import PHASES, SEPARATION_STAGES
 
 STAGES = SEPARATION_STAGES
 
@@ -51,6 +52,8 @@ class AttemptResult:
     stage_success: dict[str, bool]  # per stage the attempt reached: its outcome
     manipulation_time_s: float
     damaged: int  # non-target berries hit harder than the damage threshold
+    #: seconds per phase (``harvester.stages.PHASES``), as the controller recorded them
+    phases: dict[str, float] = field(default_factory=dict)
     # For the evaluation's page (harvester.app.html_report), not scored and not saved in
     # results.json: the attempt's record and its camera picture at alignment.
     record: AttemptRecord | None = field(default=None, compare=False, repr=False,
@@ -98,7 +101,7 @@ def _run_scene(job: SceneJob) -> list[AttemptResult]:
     (:mod:`harvester.app.evaluation.grading`)."""
     from harvester.app.compose import run_harvest
     from harvester.app.evaluation.grading import Truth, grade, origin_layer
-    from harvester.app.report import stage_obstacles
+    from harvester.app.report import phase_times, stage_obstacles
     from harvester.records import AttemptStore, Outcome
 
     config = job.config
@@ -163,6 +166,7 @@ def _run_scene(job: SceneJob) -> list[AttemptResult]:
             stage_success=g.stage_success,
             manipulation_time_s=float(rec.manipulation_time_s or 0.0),
             damaged=damage.get(rec.id, 0),
+            phases=phase_times(rec) or {},
             record=rec,
             image=images[rec.id],
         ))
@@ -265,6 +269,7 @@ def aggregate(attempts: list[AttemptResult]) -> dict[str, Any]:
         "mean_obstacles": obstacles,
         "mean_manipulation_time_s": {"success": _mean([a.manipulation_time_s for a in ok]),
                                      "failure": _mean([a.manipulation_time_s for a in bad])},
+        "mean_phase_time_s": phase_means((a.success, a.phases or None) for a in attempts),
         "failure_reasons": {k: dict(sorted(v.items())) for k, v in sorted(reasons.items())},
         "damaged_per_attempt": (sum(a.damaged for a in attempts) / n) if n else 0.0,
     }
@@ -333,6 +338,20 @@ def format_comparison(cultivar: str, seeds: Sequence[int],
             [None] * len(policies))
     row("damaged non-target berries per attempt",
         [f"{figures[p]['damaged_per_attempt']:.2f}" for p in policies], [None] * len(policies))
+    lines.append("")
+    lines.append("Time per phase (mean seconds per attempt, success / failure cases; detect "
+                 "counts from the attempt before):")
+    lines.append("")
+    lines.append("| phase | " + " | ".join(policies) + " |")
+    lines.append("|---|" + "---|" * len(policies))
+    for name in (*PHASES, "total"):
+        cells = []
+        for p in policies:
+            b = figures[p].get("mean_phase_time_s") or {}
+            cells.append(" / ".join(
+                _num((b.get(case) or {}).get("mean_s", {}).get(name), " s")
+                for case in ("success", "failure")))
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     lines.append("")
     lines.append("Failure reasons by stage:")
     for p in policies:
