@@ -258,3 +258,28 @@ def test_ruckig_calls_use_no_waypoints_and_print_nothing(monkeypatch, capfd) -> 
     assert calls["calculate"] >= traj.n_segments
     out, err = capfd.readouterr()
     assert out == "" and err == ""
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 40))
+def test_limit_usage_is_the_worst_fraction_of_every_limit(seed: int, n: int) -> None:
+    """``usage_rows`` (written without axis reductions, for the blend search's speed) is
+    the plain formula: per sample the worst joint or tool fraction of each limit, and
+    ``worst_usage`` the worst of the three, bit for bit."""
+    from harvester.motion.limits import MotionLimits, usage_rows, worst_usage
+
+    lim = MotionLimits.from_config(MotionConfig())
+    rng = np.random.default_rng(seed)
+    arrays = [rng.normal(scale=10.0 ** rng.uniform(-3, 3), size=(n, 3)) for _ in range(6)]
+    qd, qdd, qddd, pd, pdd, pddd = arrays
+    want = np.stack([
+        np.maximum(np.max(np.abs(qd) / lim.joint_velocity, axis=-1),
+                   np.linalg.norm(pd, axis=-1) / lim.cartesian_velocity),
+        np.maximum(np.max(np.abs(qdd) / lim.joint_acceleration, axis=-1),
+                   np.linalg.norm(pdd, axis=-1) / lim.cartesian_acceleration),
+        np.maximum(np.max(np.abs(qddd) / lim.joint_jerk, axis=-1),
+                   np.linalg.norm(pddd, axis=-1) / lim.cartesian_jerk),
+    ], axis=-1)
+    got = usage_rows(lim, *arrays)
+    np.testing.assert_allclose(got, want, rtol=1e-15, atol=0)
+    np.testing.assert_array_equal(worst_usage(lim, *arrays), got.max(axis=-1))

@@ -57,6 +57,18 @@ class MotionLimits:
         )
 
 
+def _norm(x: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(x, axis=-1)`` of 3-vectors, bit for bit, without the reduction."""
+    x0, x1, x2 = x[..., 0], x[..., 1], x[..., 2]
+    return np.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+
+
+def _worst(x: np.ndarray, limit: np.ndarray) -> np.ndarray:
+    """``np.max(np.abs(x) / limit, axis=-1)`` of 3-vectors, without the reduction."""
+    r = np.abs(x) / limit
+    return np.maximum(np.maximum(r[..., 0], r[..., 1]), r[..., 2])
+
+
 def usage_rows(
     limits: MotionLimits,
     qd: np.ndarray,
@@ -68,16 +80,38 @@ def usage_rows(
 ) -> np.ndarray:
     """Per sample ``(N, 3)``: the worst fraction of the velocity, acceleration and jerk
     limits used by any joint or by the tool point."""
+    return np.stack(_usage(limits, qd, qdd, qddd, pd, pdd, pddd), axis=-1)
+
+
+def worst_usage(
+    limits: MotionLimits,
+    qd: np.ndarray,
+    qdd: np.ndarray,
+    qddd: np.ndarray,
+    pd: np.ndarray,
+    pdd: np.ndarray,
+    pddd: np.ndarray,
+) -> np.ndarray:
+    """Per sample ``(N,)``: the worst fraction of any limit used (the maximum of
+    :func:`usage_rows` over its last axis)."""
+    rv, ra, rj = _usage(limits, qd, qdd, qddd, pd, pdd, pddd)
+    return np.maximum(np.maximum(rv, ra), rj)
+
+
+def _usage(
+    limits: MotionLimits,
+    qd: np.ndarray,
+    qdd: np.ndarray,
+    qddd: np.ndarray,
+    pd: np.ndarray,
+    pdd: np.ndarray,
+    pddd: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     rv = np.maximum(
-        np.max(np.abs(qd) / limits.joint_velocity, axis=-1),
-        np.linalg.norm(pd, axis=-1) / limits.cartesian_velocity,
+        _worst(qd, limits.joint_velocity), _norm(pd) / limits.cartesian_velocity
     )
     ra = np.maximum(
-        np.max(np.abs(qdd) / limits.joint_acceleration, axis=-1),
-        np.linalg.norm(pdd, axis=-1) / limits.cartesian_acceleration,
+        _worst(qdd, limits.joint_acceleration), _norm(pdd) / limits.cartesian_acceleration
     )
-    rj = np.maximum(
-        np.max(np.abs(qddd) / limits.joint_jerk, axis=-1),
-        np.linalg.norm(pddd, axis=-1) / limits.cartesian_jerk,
-    )
-    return np.stack((rv, ra, rj), axis=-1)
+    rj = np.maximum(_worst(qddd, limits.joint_jerk), _norm(pddd) / limits.cartesian_jerk)
+    return rv, ra, rj
