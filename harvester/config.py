@@ -223,6 +223,19 @@ class GripperConfig:
     closed_tolerance: float = _field(
         0.05, "finger opening fraction still counted as fully closed", ge=0, le=1
     )
+    stall_window_s: float = _field(
+        0.15,
+        "closing fingers that started to move and then moved less than stall_delta in this "
+        "long have stopped on something: fingers_not_closed at once, without waiting out "
+        "harvest.sensor_timeout_s; 0 waits it out",
+        unit="s",
+        ge=0,
+        le=10,
+    )
+    stall_delta: float = _field(
+        0.01, "finger opening fraction a closing finger must cover in stall_window_s",
+        gt=0, le=1,
+    )
 
 
 @dataclass(frozen=True)

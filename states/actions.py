@@ -10,7 +10,7 @@ machine turns the first into ``abort`` (:func:`abort_reason` names it) and the o
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -130,6 +130,52 @@ def wait_for(
     finally:
         ctx.phases.enter(was, dev.clock())
     return reading
+
+
+#: How far [opening fraction] the fingers must have closed to have started: above float32
+#: rounding (1e-7), below one control period's sweep (0.025 at close_time_s 0.4 s).
+STARTED = 1e-4
+
+
+def finger_stalled(
+    times: Sequence[float], openings: Sequence[float], window: float, delta: float
+) -> bool:
+    """Whether closing fingers have stopped short: read ``openings`` at ``times`` (in time
+    order, since the close command), they have started to move (fallen below the first
+    reading, by more than :data:`STARTED` so that a wire's rounding is no move) and have
+    covered less than ``delta`` in the last ``window`` seconds (from the latest reading at
+    least ``window`` old to the newest). Fingers that have not started (a command delay, a
+    finger held from the start) are not stalled: those wait out the timeout."""
+    if window <= 0 or len(times) < 2:
+        return False
+    now, last = times[-1], openings[-1]
+    if openings[0] - last <= STARTED:
+        return False
+    ref = None
+    for t, o in zip(times, openings, strict=True):
+        if t > now - window:
+            break
+        ref = o
+    return ref is not None and ref - last < delta
+
+
+def closed_or_stalled(ctx: Context, closed_at: float) -> Callable[[GripperReading], bool]:
+    """A :func:`wait_for` condition for a close: the fingers at ``closed_at`` or below, or
+    stalled on something (:func:`finger_stalled` with ``gripper.stall_window_s`` and
+    ``stall_delta``), which the caller tells apart by the opening."""
+    g = ctx.config.gripper
+    clock = ctx.devices.clock
+    times: list[float] = []
+    openings: list[float] = []
+
+    def done(r: GripperReading) -> bool:
+        if r.finger_opening <= closed_at:
+            return True
+        times.append(clock())
+        openings.append(r.finger_opening)
+        return finger_stalled(times, openings, g.stall_window_s, g.stall_delta)
+
+    return done
 
 
 def gripper_monitor(

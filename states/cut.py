@@ -1,14 +1,16 @@
 """``cut``: close the fingers, check the berry is inside and the fingers closed fully, cut.
 
 Fingers that stop short of closed mean an obstacle is caught between them
-(``fingers_not_closed``); a cutter that does not report done, or jams, is ``cut_failed``.
+(``fingers_not_closed``), known as soon as they stop moving
+(:func:`~states.actions.closed_or_stalled`) rather than at the sensor timeout; a cutter
+that does not report done, or jams, is ``cut_failed``.
 """
 
 from __future__ import annotations
 
 from harvester.hardware import CutterState
 from harvester.records import FailureReason, Outcome
-from states.actions import StageAbort, wait_for
+from states.actions import StageAbort, closed_or_stalled, wait_for
 from states.context import Context
 from states.separate import record
 
@@ -18,7 +20,8 @@ def run(ctx: Context) -> str:
     timeout = ctx.config.harvest.sensor_timeout_s
     gripper = ctx.devices.gripper
     gripper.close()
-    reading = wait_for(ctx, lambda r: r.finger_opening <= g.closed_tolerance, timeout)
+    # fingers that stop on something end the wait at once (gripper.stall_window_s)
+    reading = wait_for(ctx, closed_or_stalled(ctx, g.closed_tolerance), timeout)
     if reading.finger_opening > g.closed_tolerance:
         raise StageAbort(
             FailureReason.FINGERS_NOT_CLOSED,

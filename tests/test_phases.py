@@ -94,3 +94,51 @@ def test_a_damaged_phase_entry_is_ignored_not_fatal(tmp_path, bad) -> None:
 def test_phases_that_are_not_a_mapping_are_no_phases(tmp_path) -> None:
     (rec,) = _store_with_phases(tmp_path / "c.db", [(Outcome.SUCCESS, [1, 2, 3])])
     assert phase_times(rec) is None
+
+
+# ----- a stalled close is known when the fingers stop (states.actions.finger_stalled) ---------
+
+from states.actions import finger_stalled  # noqa: E402
+
+
+def _closing(times, openings):
+    return finger_stalled(times, openings, window=0.15, delta=0.01)
+
+
+def test_fingers_still_closing_are_not_stalled() -> None:
+    t = [0.01 * k for k in range(30)]
+    assert not _closing(t, [1.0 - 0.025 * k for k in range(30)])
+
+
+def test_fingers_that_moved_and_then_stopped_are_stalled_after_the_window() -> None:
+    t = [0.01 * k for k in range(40)]
+    o = [max(0.4, 1.0 - 0.025 * k) for k in range(40)]  # stop at 0.4 at t = 0.24 s
+    stopped = next(k for k, v in enumerate(o) if v == 0.4)
+    for k in range(stopped, 40):
+        assert _closing(t[:k + 1], o[:k + 1]) == (t[k] - t[stopped] >= 0.15 - 1e-12)
+
+
+def test_fingers_that_never_started_wait_out_the_timeout() -> None:
+    t = [0.01 * k for k in range(100)]
+    assert not _closing(t, [1.0] * 100)  # a command delay or a finger held from the start
+    # a delayed start, then closing, is no stall either
+    o = [1.0] * 30 + [1.0 - 0.025 * k for k in range(1, 31)]
+    assert not _closing(t[:60], o)
+
+
+def test_a_creeping_finger_under_the_delta_counts_as_stopped_and_a_zero_window_never_stalls(
+) -> None:
+    t = [0.01 * k for k in range(60)]
+    o = [1.0 - 0.025 * k for k in range(20)] + [0.5 - 0.0005 * k for k in range(40)]
+    assert _closing(t, o)
+    assert not finger_stalled(t, o, window=0.0, delta=0.01)
+    assert not finger_stalled(t[:1], o[:1], window=0.15, delta=0.01)
+
+
+def test_one_small_step_then_a_stop_is_a_stall_whatever_the_wire_rounds() -> None:
+    """Fingers part-closed by the drag (0.5) that close one step (0.01) and stop: the same
+    stall over the simulated drivers (float64) and over the wire (float32)."""
+    t = [0.01 * k for k in range(20)]
+    for o1 in (0.49, float(__import__("numpy").float32(0.49))):
+        o = [0.5] + [o1] * 19
+        assert _closing(t, o)

@@ -177,8 +177,16 @@ def test_an_obstacle_above_triggers_drag_and_push_back(tmp_path: Path) -> None:
     assert_recorded(run)
     phases = phase_times(rec)
     assert phases is not None and phases["top"] > 0  # the drag and the push-back, timed
-    # the stalled close waited out the whole sensor timeout
-    assert phases["sensor_wait"] >= Config().harvest.sensor_timeout_s
+    # the fingers stalled on the green berry: known when they stopped, not at the timeout
+    timeout = Config().harvest.sensor_timeout_s
+    assert phases["sensor_wait"] < timeout - 0.5
+    (tmp_path / "waited").mkdir()
+    waited = harvest(tmp_path / "waited", scenario="obstacle_above",
+                     config=dataclasses.replace(Config(), gripper=dataclasses.replace(
+                         Config().gripper, stall_window_s=0.0)))
+    assert waited.summary["failure_reasons"] == {"fingers_not_closed": 1}
+    assert waited.robot.truth.cut() == []
+    assert phase_times(waited.records[0])["sensor_wait"] >= timeout
     straight = harvest(tmp_path, policy="none", scenario="obstacle_above")
     assert straight.summary["failure_reasons"] == {"fingers_not_closed": 1}
     assert "separate.drag" not in straight.states
