@@ -193,7 +193,7 @@ def bench_ours(path: np.ndarray, kin: ScaraKinematics, motion: MotionConfig, tol
             chk.cartesian_velocity_usage)
 
 
-OURS = (("ours, stop at corners", 0.0), ("ours, blend 1 mm", 0.001))
+OURS = (("ours, stop at corners", 0.0), ("ours, blend 1 mm (default)", 0.001))
 BASELINE = "baseline: joint-space ruckig, rest-to-rest"
 
 

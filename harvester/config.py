@@ -186,7 +186,7 @@ class MotionConfig:
     )
     max_cartesian_jerk: float = _field(30.0, "tool jerk limit (norm)", unit="m/s^3", gt=0)
     blend_tolerance: float = _field(
-        0.0,
+        0.001,
         "corner blending radius: how far the tool may pass from a corner waypoint; "
         "0 stops at every corner",
         unit="m",

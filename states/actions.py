@@ -73,8 +73,11 @@ def move_through(
     waypoints: np.ndarray,
     monitor: Monitor | None = None,
     reasons: dict[str, FailureReason] | None = None,
+    stops: Sequence[int] = (),
 ) -> ExecutionResult:
-    """Move from where the tool is now through ``waypoints`` ``(K, 3)`` in straight lines.
+    """Move from where the tool is now through ``waypoints`` ``(K, 3)`` in straight lines,
+    passing corners at speed within ``motion.blend_tolerance`` except at the waypoints
+    whose indices are in ``stops``, where the tool comes to rest.
 
     A monitor's stop reason (a ``FailureReason`` value) becomes a :class:`StageAbort`;
     faults and e-stops raise the hardware errors. ``ctx.before_motion`` sees the path first;
@@ -83,7 +86,7 @@ def move_through(
     start = ctx.tool_point()
     path = np.vstack([start, np.asarray(waypoints, dtype=float).reshape(-1, 3)])
     try:
-        trajectory = ctx.planner.plan(path)
+        trajectory = ctx.planner.plan(path, stops=[i + 1 for i in stops])
     except UnreachableError as exc:
         raise StageAbort(FailureReason.UNREACHABLE, str(exc)) from None
     if ctx.before_motion is not None:

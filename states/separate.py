@@ -110,5 +110,6 @@ def drag(ctx: Context) -> str:
         lambda r: r.finger_opening <= opening + g.closed_tolerance,
         g.close_time_s * (1.0 - opening) + 0.2,
     )
-    move_through(ctx, plan.stage("top"), gripper_monitor(ctx, lambda r: None))
+    # the drag comes to rest before the push-back turns it round (paper Fig. 11(a-4, a-5))
+    move_through(ctx, plan.stage("top"), gripper_monitor(ctx, lambda r: None), stops=(0,))
     return "dragged"  # the top stage succeeds with the cut (fingers closed, nothing caught)

@@ -22,9 +22,12 @@ PERIOD = 1.0 / MOTION.control_rate_hz
 TOL = 1.01
 
 
-@pytest.fixture(scope="module")
-def traj() -> JointTrajectory:
-    return TrajectoryPlanner.from_config(MOTION, KIN).plan(pick_path())
+@pytest.fixture(scope="module", params=[0.001, 0.0], ids=["blended", "stop-at-corners"])
+def traj(request) -> JointTrajectory:
+    """The pick path as planned by default (corners blended within 1 mm) and stopping at
+    every corner: every executor test runs on both."""
+    motion = dataclasses.replace(MOTION, blend_tolerance=request.param)
+    return TrajectoryPlanner.from_config(motion, KIN).plan(pick_path())
 
 
 def make(traj: JointTrajectory, **kw) -> tuple[RecordingArm, FakeClock, TrajectoryExecutor]:
@@ -304,3 +307,21 @@ def test_a_refused_braking_setpoint_asks_the_drive_to_stop(traj) -> None:
     assert result.source is StopSource.SETPOINT_REFUSED and "while stopping" in result.reason
     assert arm.stop_calls == 1
     assert len(arm.setpoints) == stop_at + 2
+
+
+def test_a_blended_path_brakes_smoothly_from_any_point() -> None:
+    """Braking from every 10th control cycle of the blended pick path: each stop is a ramp
+    within the limits that ends at rest, wherever on the rounded corners it starts."""
+    blended = TrajectoryPlanner.from_config(MOTION, KIN).plan(pick_path())
+    starts, durations = blended.segment_start_times, blended.profiles.duration
+    assert MOTION.blend_tolerance > 0
+    assert np.any(starts[1:] < starts[:-1] + durations[:-1] - 1e-6)  # corners do overlap
+    n = len(blended.sample_at_rate(MOTION.control_rate_hz).time) - 1
+    for stop_at in range(2, n, 10):
+        arm, _, ex = make(blended)
+        result = ex.execute(blended, monitor=lambda info, k=stop_at: (
+            "berry_lost" if info.index == k else None))
+        assert not result.completed and result.reason == "berry_lost"
+        np.testing.assert_allclose(arm.setpoints[-1].velocity, 0.0, atol=1e-9)
+        np.testing.assert_allclose(arm.setpoints[-1].acceleration, 0.0, atol=1e-9)
+        assert_stream_within_limits(arm, blended.start_position)

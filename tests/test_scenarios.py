@@ -160,7 +160,13 @@ def test_an_obstacle_above_triggers_drag_and_push_back(tmp_path: Path) -> None:
     cup after the push-back, all six fingertips close on it (the most open finger reads
     0.19) and the attempt is aborted with nothing cut; without the drag the same happens.
     (Version 1's three fingers, averaged, let the fingers "close" around it.)"""
-    run = harvest(tmp_path, scenario="obstacle_above")
+    drag_points: list[np.ndarray] = []
+
+    def watch_drag(state: str, ctx: Any, robot: SimRobot, seen: dict[str, Any]) -> None:
+        ctx.on_cycle = ((lambda c, info: drag_points.append(info.point))
+                        if state == "separate.drag" else None)
+
+    run = harvest(tmp_path, scenario="obstacle_above", hook=watch_drag)
     rec = run.records[0]
     occupancy = np.asarray(rec.occupancy, dtype=bool)
     assert occupancy[0, 1, 1]  # layer 1, C_C
@@ -171,6 +177,11 @@ def test_an_obstacle_above_triggers_drag_and_push_back(tmp_path: Path) -> None:
     assert np.linalg.norm(drag[:2] - axis[:2]) == pytest.approx(Config().separation.l)
     np.testing.assert_allclose(back[:2], axis[:2])  # pushed back onto the axis
     assert drag[2] > axis[2] and back[2] > drag[2]  # both steps rise
+    # corners are blended by default, but the drag comes to rest at its turn
+    pts = np.asarray(drag_points)
+    k = int(np.argmin(np.linalg.norm(pts - drag, axis=1)))
+    assert np.linalg.norm(pts[k] - drag) < 1e-6
+    assert np.linalg.norm(pts[k + 1] - pts[k]) < 1e-6
     assert run.summary["successes"] == 0
     assert run.summary["failure_reasons"] == {"fingers_not_closed": 1}
     assert run.robot.truth.cut() == []  # the cutter does not cut with a finger held open

@@ -24,7 +24,9 @@ from harvester.motion.trajectory import (
 )
 
 KIN = ScaraKinematics.from_config(ArmConfig())
-MOTION = MotionConfig()
+#: Stopping at every corner: the plain planner most of these tests check (the default
+#: blends corners within 1 mm: test_blending_rounds_corners_within_tolerance_and_saves_time).
+MOTION = MotionConfig(blend_tolerance=0.0)
 LIMITS = MotionLimits.from_config(MOTION)
 PLANNER = TrajectoryPlanner.from_config(MOTION, KIN)
 TOL = 1.01  # sampled limits may exceed by at most 1 %
@@ -102,7 +104,7 @@ def test_starts_and_ends_at_rest(pick) -> None:
     np.testing.assert_allclose(traj.sample(np.array([-1.0])).point[0], w[0])
 
 
-def test_stops_at_every_corner_by_default(pick) -> None:
+def test_stops_at_every_corner_without_a_blend_tolerance(pick) -> None:
     _, traj = pick
     corner_times = traj.waypoint_times[4:-1]  # after the collinear approach
     speed = np.linalg.norm(traj.sample(corner_times).cartesian_velocity, axis=1)
@@ -283,3 +285,35 @@ def test_limit_usage_is_the_worst_fraction_of_every_limit(seed: int, n: int) -> 
     got = usage_rows(lim, *arrays)
     np.testing.assert_allclose(got, want, rtol=1e-15, atol=0)
     np.testing.assert_array_equal(worst_usage(lim, *arrays), got.max(axis=-1))
+
+
+def test_a_blended_path_comes_to_rest_only_at_the_stops_it_is_given(pick) -> None:
+    """Blending passes corners at speed; a waypoint named in ``stops`` is a corner where the
+    tool is at rest (the drag's turn before the push-back); the other corners still blend,
+    and the ends and a waypoint on a straight stretch are no corners."""
+    w, _ = pick
+    planner = TrajectoryPlanner.from_config(MotionConfig(blend_tolerance=0.001), KIN)
+    free = planner.plan(w)
+
+    def speeds(traj):
+        return np.linalg.norm(traj.sample(traj.waypoint_times).cartesian_velocity, axis=1)
+
+    from harvester.motion.path import clean_path
+
+    corners, seg_of, along = clean_path(w)
+    corner = (along == 0) & (seg_of >= 1) & (seg_of < len(corners) - 1)
+    passing = np.flatnonzero(corner & (speeds(free) > 1e-4))
+    assert len(passing) >= 2
+    i, j = int(passing[0]), int(passing[-1])
+    held = planner.plan(w, stops=[i])
+    v = speeds(held)
+    assert v[i] < 1e-9 and v[j] > 1e-4
+    np.testing.assert_allclose(KIN.fk(held.sample(held.waypoint_times[i:i + 1]).position[0]),
+                               w[i], atol=1e-9)
+    assert held.duration > free.duration
+    # the ends and a point inside a segment are no corners: nothing changes
+    mid = np.vstack([w[:1], (w[0] + w[1]) / 2, w[1:]])
+    same = planner.plan(mid, stops=[0, 1, len(mid) - 1])
+    assert same.duration == pytest.approx(planner.plan(mid).duration, abs=1e-12)
+    with pytest.raises(ValueError, match="outside"):
+        planner.plan(w, stops=[len(w)])

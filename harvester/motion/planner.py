@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,8 +53,14 @@ class TrajectoryPlanner:
         )
 
     # ------------------------------------------------------------------ public
-    def plan(self, waypoints: np.ndarray, elbow: Elbow | None = None) -> JointTrajectory:
-        """One rest-to-rest trajectory through ``waypoints`` ``(K, 3)`` (arm frame, m)."""
+    def plan(
+        self, waypoints: np.ndarray, elbow: Elbow | None = None, stops: Sequence[int] = ()
+    ) -> JointTrajectory:
+        """One rest-to-rest trajectory through ``waypoints`` ``(K, 3)`` (arm frame, m).
+
+        With a blend tolerance the tool passes the corners at speed, except at the
+        waypoints whose indices are in ``stops``: it comes to rest there (a waypoint on a
+        straight stretch is no corner and is passed at speed either way)."""
         w = np.array(waypoints, dtype=float)
         if w.ndim != 2 or w.shape[1] != 3 or len(w) == 0:
             raise ValueError(f"waypoints must have shape (K, 3) with K >= 1, got {w.shape}")
@@ -89,6 +96,9 @@ class TrajectoryPlanner:
             overlaps, corner_times = blend(
                 kin, self.blend_tolerance, corners, u, profiles, side, lim
             )
+            rest = stop_corners(stops, seg_of, along, n)
+            overlaps[rest] = 0.0  # a stop always keeps within every limit
+            corner_times[rest] = 0.0
         starts = np.zeros(n)
         for k in range(1, n):
             starts[k] = starts[k - 1] + profiles.duration[k - 1] - overlaps[k - 1]
@@ -226,6 +236,21 @@ class TrajectoryPlanner:
             ),
             axis=1,
         )
+
+
+def stop_corners(
+    stops: Sequence[int], seg_of: np.ndarray, along: np.ndarray, n: int
+) -> np.ndarray:
+    """The interior corners (indices into the ``n - 1`` blends) at the waypoints ``stops``
+    (indices into the waypoints that :func:`~harvester.motion.path.clean_path` mapped to
+    ``seg_of`` and ``along``): a waypoint starting segment ``k`` (``1 <= k < n``) is corner
+    ``k - 1``; the ends and waypoints inside a segment are none."""
+    idx = np.asarray(list(stops), dtype=int).reshape(-1)
+    if len(idx) and (idx.min() < -len(seg_of) or idx.max() >= len(seg_of)):
+        raise ValueError(f"stops {sorted(set(idx.tolist()))} outside the {len(seg_of)} waypoints")
+    k = seg_of[idx]
+    at_corner = (along[idx] <= DUP_EPS) & (k >= 1) & (k < n)
+    return np.unique(k[at_corner] - 1)
 
 
 def plan_trajectory(
