@@ -209,7 +209,11 @@ class HarvestMachine:
         try:
             # the hook's time (a debug step, a daemon's pause) counts in the state's phase,
             # as it counts in the manipulation time
-            ctx.phases.enter(PHASE_OF.get(state), ctx.devices.clock())
+            phase = PHASE_OF.get(state)
+            if phase is None:
+                ctx.phases.reset()  # between runs (idle, done): no attempt's time
+            else:
+                ctx.phases.enter(phase, ctx.devices.clock())
             if self.on_enter is not None:
                 self.on_enter(state, ctx)
             if work is None:

@@ -1,7 +1,8 @@
 """Where an attempt's time goes: a stopwatch over the phases of :data:`harvester.stages.PHASES`.
 
 The machine (:mod:`states.machine`) starts each state's phase before the state's work
-(:data:`PHASE_OF`; a state with no phase, such as ``idle`` or ``fault``, stops the clock),
+(:data:`PHASE_OF`; a state with no phase, ``idle`` or ``done``, stops the clock and forgets
+what was counted since the last attempt, which belongs to none),
 :func:`states.actions.wait_for` takes its polling out into ``sensor_wait``, and
 :func:`states.retreat.finish` takes the totals with the attempt's record. Time spent in the
 machine's ``on_enter`` hook (the debug mode's step, a daemon's pause) counts in the state's
@@ -43,6 +44,10 @@ class PhaseClock:
             self.totals[was] = self.totals.get(was, 0.0) + max(0.0, now - self.since)
         self.current, self.since = phase, now
         return was
+
+    def reset(self) -> None:
+        """Stop, and forget what was counted (time that belongs to no attempt)."""
+        self.totals, self.current = {}, None
 
     def take(self, now: float) -> dict[str, float]:
         """The totals up to ``now`` (the running phase's share included); counting starts

@@ -142,3 +142,12 @@ def test_one_small_step_then_a_stop_is_a_stall_whatever_the_wire_rounds() -> Non
     for o1 in (0.49, float(__import__("numpy").float32(0.49))):
         o = [0.5] + [o1] * 19
         assert _closing(t, o)
+
+
+def test_a_reset_forgets_time_that_belongs_to_no_attempt() -> None:
+    c = PhaseClock()
+    c.enter("retreat", 0.0)  # a fault braking outside an attempt, say
+    c.reset()
+    assert c.current is None and c.take(5.0) == {}
+    c.enter("detect", 6.0)
+    assert c.take(7.5) == {"detect": 1.5}
