@@ -1,7 +1,8 @@
 """The real gripper driver: a :class:`harvester.hardware.Gripper` over a
-:class:`SerialLink`. ``open`` / ``close`` / ``cut`` are acknowledged commands (they return
-once the controller has started the motion); ``read`` returns the latest GRIPPER_STATE, and
-raises :class:`~harvester.hardware.DeviceFault` when any of its numbers (IR readings, berry
+:class:`SerialLink`. ``open`` / ``close`` / ``cut`` / ``store`` / ``unload`` are
+acknowledged commands (they return once the controller has started the motion); ``read``
+returns the latest GRIPPER_STATE (its ``stored`` from the flags' bits 4-7), and raises
+:class:`~harvester.hardware.DeviceFault` when any of its numbers (IR readings, berry
 offset, finger opening) is not finite, as the arm driver does for joint telemetry."""
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ from drivers.protocol import (
     GripperCut,
     GripperOpen,
     GripperStateMsg,
+    GripperStore,
+    GripperUnload,
     non_finite,
 )
 from harvester.config import GripperConfig
@@ -47,6 +50,12 @@ class SerialGripper:
 
     def cut(self) -> None:
         self.link.request(GripperCut(), timeout=self.command_timeout)
+
+    def store(self) -> None:
+        self.link.request(GripperStore(), timeout=self.command_timeout)
+
+    def unload(self) -> None:
+        self.link.request(GripperUnload(), timeout=self.command_timeout)
 
     def read(self) -> GripperReading:
         """The latest reading; ``timestamp`` is the host receive time (monotonic).
@@ -82,6 +91,7 @@ class SerialGripper:
             cutter=CutterState(CUTTER_NAMES[msg.cutter]),
             timestamp=received,
             fault=msg.fault or None,
+            stored=msg.stored,
         )
 
     def wait_reading(self, timeout: float = 1.0) -> GripperReading:

@@ -147,6 +147,8 @@ class MsgType(enum.IntEnum):
     GRIPPER_CLOSE = 0x07
     GRIPPER_CUT = 0x08
     ESTOP = 0x09
+    GRIPPER_STORE = 0x0A
+    GRIPPER_UNLOAD = 0x0B
     SETPOINT = 0x10
     HEARTBEAT = 0x11
     JOINT_STATE = 0x20
@@ -188,6 +190,10 @@ STATE_HOMED = 0x02
 STATE_ESTOP = 0x04
 STATE_FAULT = 0x08
 STATE_BERRY = 0x01  # gripper flags
+#: Gripper flags bits 4-7: the berries in the gripper's internal store (0-15; a firmware
+#: without a store sends 0, a host that does not know them ignores them).
+STATE_STORED_SHIFT = 4
+STATE_STORED_MAX = 0x0F
 
 SIM_ADVANCE = 0x01  # SIM_STEP mode bits
 SIM_SAMPLE_ARM = 0x02
@@ -384,6 +390,22 @@ class GripperCut(Message):
 
 
 @dataclass(frozen=True)
+class GripperStore(Message):
+    """Command: start moving the cut berry in the closed cup into the internal store."""
+
+    TYPE: ClassVar[MsgType] = MsgType.GRIPPER_STORE
+    COMMAND: ClassVar[bool] = True
+
+
+@dataclass(frozen=True)
+class GripperUnload(Message):
+    """Command: start emptying the internal store (over the punnet)."""
+
+    TYPE: ClassVar[MsgType] = MsgType.GRIPPER_UNLOAD
+    COMMAND: ClassVar[bool] = True
+
+
+@dataclass(frozen=True)
 class EStop(Message):
     """Command: engage the (software) emergency stop; the drives stop and hold."""
 
@@ -500,7 +522,8 @@ class JointStateMsg(Message):
 class GripperStateMsg(Message):
     """Device -> host, streamed: the gripper's sensors. ``device_time`` [s] float64,
     three IR readings ``[0, 1]``, berry offset ``(x, y)`` [m], finger opening ``[0, 1]``
-    (float32 each), flags (``STATE_BERRY``), cutter code (``CUTTER_CODES``), fault text."""
+    (float32 each), flags (``STATE_BERRY``; bits 4-7 the berries in the store,
+    :attr:`stored`), cutter code (``CUTTER_CODES``), fault text."""
 
     TYPE: ClassVar[MsgType] = MsgType.GRIPPER_STATE
     LAYOUT: ClassVar[struct.Struct] = _fixed("d6fBB")
@@ -511,6 +534,11 @@ class GripperStateMsg(Message):
     flags: int = 0
     cutter: int = 0
     fault: str = ""
+
+    @property
+    def stored(self) -> int:
+        """The berries in the gripper's internal store (flags bits 4-7)."""
+        return (self.flags >> STATE_STORED_SHIFT) & STATE_STORED_MAX
 
     def pack(self) -> bytes:
         head = self.LAYOUT.pack(self.device_time, *self.ir, *self.berry_offset,
@@ -636,8 +664,9 @@ class SimTime(Message):
 MESSAGE_TYPES: dict[int, type[Message]] = {
     cls.TYPE: cls
     for cls in (Hello, HelloReply, Enable, Disable, Home, Stop, GripperOpen, GripperClose,
-                GripperCut, EStop, Setpoint, Heartbeat, DeviceHeartbeat, JointStateMsg,
-                GripperStateMsg, FaultReport, Ack, Nak, SimStep, SimTime)
+                GripperCut, GripperStore, GripperUnload, EStop, Setpoint, Heartbeat,
+                DeviceHeartbeat, JointStateMsg, GripperStateMsg, FaultReport, Ack, Nak, SimStep,
+                SimTime)
 }
 REPLY_TYPES = (Ack, Nak, HelloReply, SimTime)
 

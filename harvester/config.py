@@ -164,8 +164,12 @@ class MotionConfig:
     """Jerk-limited motion: joint and Cartesian limits, control rate, corner blending.
 
     The Cartesian limits bound the tool point's speed, the norm of its acceleration and the
-    norm of its jerk. ``blend_tolerance`` 0 stops at every corner between non-collinear path
-    segments (every waypoint is passed exactly); a positive value lets consecutive segments
+    norm of its jerk on every straight-line move: inside the canopy (every separation
+    motion, the rise to a target's entry point, the way down after a pick). Travel below
+    the plants and to the punnet is joint-interpolated (``harvester.motion.joint_move``):
+    there only the joint limits, the drives', bind. ``blend_tolerance`` 0 stops at every
+    corner between non-collinear path segments (every waypoint is passed exactly); a
+    positive value lets consecutive segments
     overlap in time so the tool rounds the corner, passing within that distance of the
     waypoint (see ``harvester.motion.trajectory``).
     """
@@ -235,6 +239,14 @@ class GripperConfig:
     stall_delta: float = _field(
         0.01, "finger opening fraction a closing finger must cover in stall_window_s",
         gt=0, le=1,
+    )
+    store_capacity: int = _field(
+        5,
+        "berries the gripper's internal store takes: each cut berry is stored and the arm "
+        "goes to the punnet only when the store is full or the section is done; 0 (a "
+        "gripper without a store): to the punnet after every pick",
+        ge=0,
+        le=15,
     )
 
 
@@ -372,7 +384,21 @@ class HarvestConfig:
         (0.35, 0.05, 0.10), "where ripe berries are delivered (arm frame)", unit="m"
     )
     safe_z: float = _field(
-        0.08, "travel height below the canopy for moves between targets", unit="m", ge=0
+        0.08,
+        "lowest travel height for moves between targets (and the travel height when "
+        "travel_from_detections is off)",
+        unit="m",
+        ge=0,
+    )
+    travel_from_detections: bool = _field(
+        True,
+        "travel between targets just below the section's berries: travel_clearance below "
+        "the lowest entry point of the targets detected (each below its target's bottom "
+        "RoI layer), never below safe_z; off: always at safe_z",
+    )
+    travel_clearance: float = _field(
+        0.02, "travel height below the lowest entry point of the detected targets", unit="m",
+        ge=0, le=0.5,
     )
     max_attempts: int = _field(50, "attempts per plant section at most", ge=1)
     sensor_timeout_s: float = _field(

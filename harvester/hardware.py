@@ -103,6 +103,8 @@ class GripperReading:
     blocked). ``berry_present`` says whether a berry is inside the cup, ``berry_offset`` its
     lateral ``(x, y)`` offset from the gripper axis in metres (arm-frame axes; zeros when no
     berry). ``finger_opening`` is the opening fraction, 1 = fully open, 0 = fully closed.
+    ``stored`` is how many berries the gripper's internal store holds (0 for a gripper
+    without one).
     """
 
     ir: np.ndarray
@@ -112,6 +114,7 @@ class GripperReading:
     cutter: CutterState
     timestamp: float
     fault: str | None = None
+    stored: int = 0
 
 
 @runtime_checkable
@@ -128,6 +131,16 @@ class Gripper(Protocol):
 
     def cut(self) -> None:
         """Start a cut of whatever peduncle is in the cutter slot (non-blocking)."""
+
+    def store(self) -> None:
+        """Start moving the cut berry held in the closed cup into the gripper's internal
+        store (non-blocking): once done the cup is empty (the IR sensors no longer see it)
+        and ``read().stored`` counts one more. A full store, an empty cup or a gripper
+        without a store leave everything as it is."""
+
+    def unload(self) -> None:
+        """Start emptying the internal store (over the punnet; non-blocking): ``read().
+        stored`` reads 0 once done."""
 
     def read(self) -> GripperReading:
         """The latest sensor reading (non-blocking)."""

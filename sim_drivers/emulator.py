@@ -72,6 +72,8 @@ from drivers.protocol import (
     STATE_ESTOP,
     STATE_FAULT,
     STATE_HOMED,
+    STATE_STORED_MAX,
+    STATE_STORED_SHIFT,
     Ack,
     DeviceHeartbeat,
     EStop,
@@ -499,6 +501,8 @@ class FirmwareEmulator:
             "GripperOpen": g.open if g is not None else no_gripper,
             "GripperClose": g.close if g is not None else no_gripper,
             "GripperCut": g.cut if g is not None else no_gripper,
+            "GripperStore": g.store if g is not None else no_gripper,
+            "GripperUnload": g.unload if g is not None else no_gripper,
             "EStop": self._estop,
         }
 
@@ -756,7 +760,9 @@ class FirmwareEmulator:
         off = np.asarray(r.berry_offset, dtype=float).reshape(2)
         msg = GripperStateMsg(
             self._device_time(), _tuple3(ir), (float(off[0]), float(off[1])),
-            float(r.finger_opening), STATE_BERRY if r.berry_present else 0,
+            float(r.finger_opening),
+            (STATE_BERRY if r.berry_present else 0)
+            | min(int(r.stored), STATE_STORED_MAX) << STATE_STORED_SHIFT,
             CUTTER_CODES[r.cutter.value], r.fault or "",
         )
         self._last_gripper = msg

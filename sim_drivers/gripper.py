@@ -16,6 +16,12 @@
   chain segment that crosses the cutter slot (a disc of ``slot_radius`` around the
   gripper axis just under the closed fingertips) is cut: its berry (or, for a truss
   stem, every berry below) is detached. With a finger held open the blade cuts nothing.
+* Store: ``store`` takes ``store_time`` and then moves every cut berry the closed cup
+  holds into the internal store in the housing (when they fit in ``store_capacity``;
+  otherwise nothing moves): they leave the simulation and the IR sensors' view, and their
+  mass stays with the gripper (:attr:`SimGripper.stored_mass`; the gripper is placed
+  kinematically, so the payload changes no motion). ``unload`` empties the store after
+  ``unload_time``; :attr:`SimGripper.unloaded` keeps what it delivered.
 * IR: three reflective distance sensors on the cup wall at 120 degrees look at the axis,
   each over a cone of ``ir_fov``; a reading is ``1 - gap / ir_range`` (clipped to
   ``[0, 1]``, plus noise) where ``gap`` is the distance to the nearest berry or flower
@@ -69,6 +75,10 @@ class SimGripper:
         self.cutter = CutterState.IDLE
         self._cut_left = 0.0
         self.cut_log: list[tuple[float, tuple[int, ...]]] = []  # (time, berry ids) per cut
+        self.stored: list[int] = []  # berry ids in the internal store
+        self.unloaded: list[int] = []  # berry ids the store delivered, in order
+        self._store_left: float | None = None  # time until a store (or unload) is done
+        self._unload_left: float | None = None
         self.blocked = np.zeros(geometry.finger_count, dtype=bool)
         self._still: np.ndarray | None = None  # ``opening`` once later steps leave it as is
         # a stall threshold that zero force/penetration already reaches: never skip a step
@@ -114,6 +124,19 @@ class SimGripper:
         self.cutter = CutterState.CUTTING
         self._cut_left = self.config.cut_time_s + self.faults.gripper_delay
 
+    def store(self) -> None:
+        if self._store_left is None:
+            self._store_left = self.geometry.store_time + self.faults.gripper_delay
+
+    def unload(self) -> None:
+        if self._unload_left is None:
+            self._unload_left = self.geometry.unload_time + self.faults.gripper_delay
+
+    @property
+    def stored_mass(self) -> float:
+        """Mass of the berries in the store [kg]."""
+        return sum(self.world.scene.berry(bid).mass for bid in self.stored)
+
     def read(self) -> GripperReading:
         if self._on_read is not None:
             self._on_read()
@@ -128,6 +151,7 @@ class SimGripper:
             ir=ir, berry_present=present, berry_offset=offset,
             finger_opening=max(self.opening.tolist()), cutter=self.cutter,
             timestamp=self._clock(), fault=self.faults.gripper_fault,
+            stored=len(self.stored),
         )
 
     # ----- simulation -----------------------------------------------------------------
@@ -142,15 +166,27 @@ class SimGripper:
             self._cut_left -= dt
             if self._cut_left <= 0:
                 self._finish_cut()
+        if self._store_left is not None:
+            self._store_left -= dt
+            if self._store_left <= 0:
+                self._store_left = None
+                self._finish_store()
+        if self._unload_left is not None:
+            self._unload_left -= dt
+            if self._unload_left <= 0:
+                self._unload_left = None
+                self.unloaded.extend(self.stored)
+                self.stored = []
         # the robot places the gripper body (tool pose and these finger angles) next
 
     @property
     def fingers_still(self) -> bool:
         """Whether further steps leave the fingers where they are until a new command or a
-        finger contact (all open, or every finger closed or stalled), with no command delay
-        or cut pending."""
+        finger contact (all open, or every finger closed or stalled), with no command delay,
+        cut, store or unload pending."""
         return (self.opening is self._still and self._delay <= 0
-                and self.cutter is not CutterState.CUTTING and not self._feels_force())
+                and self.cutter is not CutterState.CUTTING and not self._feels_force()
+                and self._store_left is None and self._unload_left is None)
 
     def _feels_force(self) -> bool:
         """Closing with a finger contact in the last step (which may stall a finger)."""
@@ -181,6 +217,12 @@ class SimGripper:
                     moving = True
         if not moving:
             self._still = self.opening
+
+    def _finish_store(self) -> None:
+        """The held berries drop into the store, if they all fit."""
+        held = self.world.held
+        if held and len(self.stored) + len(held) <= self.geometry.store_capacity:
+            self.stored.extend(self.world.release())
 
     def cutter_centre(self) -> np.ndarray:
         """Centre of the cutter slot [m] (arm frame)."""

@@ -180,6 +180,12 @@ class LockstepGripper:
     def cut(self) -> None:
         self.driver.cut()
 
+    def store(self) -> None:
+        self.driver.store()
+
+    def unload(self) -> None:
+        self.driver.unload()
+
     def read(self) -> GripperReading:
         self.sim_clock.step(SIM_SAMPLE_GRIPPER)
         try:

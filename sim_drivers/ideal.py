@@ -95,6 +95,7 @@ class IdealGripper:
         self._cut_end: float | None = None
         self._last = time.monotonic()
         self.commands: list[str] = []
+        self.stored = 0
 
     def open(self) -> None:
         self.commands.append("open")
@@ -107,6 +108,17 @@ class IdealGripper:
     def cut(self) -> None:
         self.commands.append("cut")
         self._cut_end = time.monotonic() + self.cut_time
+
+    def store(self) -> None:
+        """The berry in the cup (``berry_present``) goes into the store at once."""
+        self.commands.append("store")
+        if self.berry_present:
+            self.berry_present = False
+            self.stored += 1
+
+    def unload(self) -> None:
+        self.commands.append("unload")
+        self.stored = 0
 
     def read(self) -> GripperReading:
         now = time.monotonic()
@@ -123,4 +135,4 @@ class IdealGripper:
         ir = np.full(3, 0.8 if self.berry_present else 0.0)
         offset = np.array([0.001, -0.002]) if self.berry_present else np.zeros(2)
         return GripperReading(ir, self.berry_present, offset, self._opening, cutter, now,
-                              self.fault)
+                              self.fault, self.stored)

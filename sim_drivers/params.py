@@ -217,6 +217,10 @@ class GripperGeometry:
     ``ir_height`` below the tool point, looking at the axis; each sees a cone of
     ``ir_fov`` (full angle), sampled by ``ir_rays`` rays in the horizontal plane.
 
+    A cut berry held in the closed cup can be moved into the internal store in the housing
+    (``store_capacity`` berries, ``store_time`` each, emptied in ``unload_time``): it
+    leaves the cup and the IR sensors' view, and its mass stays with the gripper.
+
     Contact rules (docs/simulator.md): a closing finger stops (stalls) when its contact
     force reaches ``stall_force`` or when it would sink more than ``stall_penetration``
     into a berry or flower (a rigid finger cannot crush fruit, but pushes a thin peduncle
@@ -247,6 +251,12 @@ class GripperGeometry:
     stall_force: float = 3.0  # N, finger motor stalls on this much contact force
     stall_penetration: float = 0.002  # m, a rigid finger cannot sink deeper into a berry
     cut_max_opening: float = 0.10  # opening fraction: the fingertips ring the 10 mm slot
+    # the internal berry store in the housing under the palm (docs/simulator.md, "Berry
+    # store"): how many berries it takes, how long a cut berry takes to drop from the
+    # closed cup into it, and how long the store takes to empty over the punnet
+    store_capacity: int = 5
+    store_time: float = 0.25  # s
+    unload_time: float = 0.5  # s
 
     def tip_offset(self, angle: float) -> tuple[float, float]:
         """Fingertip (radius, height above the pivot) at finger ``angle`` [rad, + outwards]."""

@@ -1,5 +1,5 @@
-"""``abort``: the arm has already braked to rest; open, retreat straight down, record the
-failure with its reason, and go on with the next target."""
+"""``abort``: the arm has already braked to rest; open, retreat straight down to the travel
+height, record the failure with its reason, and go on with the next target."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ def run(ctx: Context) -> str:
     )
     ctx.devices.gripper.open()
     here = ctx.tool_point()
-    safe = ctx.config.harvest.safe_z
+    safe = ctx.travel_height()
     if here[2] > safe:
         move_through(ctx, np.array([[here[0], here[1], safe]]))
     if ctx.attempt is not None:

@@ -89,11 +89,33 @@ def move_through(
         trajectory = ctx.planner.plan(path, stops=[i + 1 for i in stops])
     except UnreachableError as exc:
         raise StageAbort(FailureReason.UNREACHABLE, str(exc)) from None
+    return _execute(ctx, trajectory, path, monitor)
+
+
+def move_joint(ctx: Context, goal: np.ndarray, monitor: Monitor | None = None) -> ExecutionResult:
+    """Move the tool to ``goal`` ``(3,)`` by a joint-interpolated move
+    (:meth:`~harvester.motion.trajectory.TrajectoryPlanner.plan_joint`): the fastest way,
+    for travel below the plants only, since the tool's ``(x, y)`` sweeps an arc (its height
+    stays between the two ends). Stops, faults and monitors as :func:`move_through`."""
+    goal = np.asarray(goal, dtype=float).reshape(3)
+    start = ctx.tool_point()
+    try:
+        trajectory = ctx.planner.plan_joint(
+            np.asarray(ctx.devices.arm.read_state().position, dtype=float), goal)
+    except UnreachableError as exc:
+        raise StageAbort(FailureReason.UNREACHABLE, str(exc)) from None
+    return _execute(ctx, trajectory, np.vstack([start, goal]), monitor)
+
+
+def _execute(ctx: Context, trajectory: object, path: np.ndarray,
+             monitor: Monitor | None) -> ExecutionResult:
+    """Run a planned move (``path``: the tool's start and waypoints, for
+    ``ctx.before_motion``) and turn how it ended into the errors of :func:`move_through`."""
     if ctx.before_motion is not None:
         ctx.before_motion(ctx, path)
     if ctx.stop_requested.is_set() and not ctx.stopping:
         raise StopRequested("stop requested before the motion")
-    result = ctx.executor.execute(trajectory, stoppable(ctx, monitor))
+    result = ctx.executor.execute(trajectory, stoppable(ctx, monitor))  # type: ignore[arg-type]
     if result.completed:
         return result
     if result.source is StopSource.MONITOR and result.reason == STOP_REASON:

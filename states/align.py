@@ -19,19 +19,26 @@ import numpy as np
 from harvester.perception.overlay import attempt_picture
 from harvester.perception.pipeline import Target
 from harvester.records import FailureReason, Outcome
-from states.actions import StageAbort, move_through
+from states.actions import StageAbort, move_joint, move_through
 from states.context import Context
 from states.detect import locate
 
 
-def below(ctx: Context, target: Target) -> np.ndarray:
-    """Travel path from the tool to straight below the target's entry point: down to the
-    travel height, across, and up to the entry height."""
+def approach(ctx: Context, target: Target) -> None:
+    """Travel from the tool to straight below the target's entry point: straight down to
+    the travel height (:meth:`~states.context.Context.travel_height`) if above it, across
+    below the plants by a joint-interpolated move (the fastest; its arc stays between the
+    two heights, below every detected target's entry point), and straight up to the entry
+    height (below the target's bottom RoI layer)."""
     plan = ctx.policy.plan(target, ctx.config.separation, ctx.tool_point())
     entry = plan.waypoints[0]
     here = ctx.tool_point()
-    safe = min(ctx.config.harvest.safe_z, float(entry[2]))
-    return np.array([[here[0], here[1], min(here[2], safe)], [entry[0], entry[1], safe], entry])
+    safe = min(ctx.travel_height(), float(entry[2]))
+    if here[2] > safe + 1e-6:
+        move_through(ctx, np.array([[here[0], here[1], safe]]))
+    move_joint(ctx, np.array([entry[0], entry[1], safe]))
+    if entry[2] > safe + 1e-6:
+        move_through(ctx, entry[None, :])
 
 
 def relocate(ctx: Context, estimate: Target) -> Target:
@@ -49,7 +56,7 @@ def run(ctx: Context) -> str:
     assert attempt is not None
     h = ctx.config.harvest
     estimate = attempt.target
-    move_through(ctx, below(ctx, estimate))
+    approach(ctx, estimate)
     for _ in range(h.align_max_iterations):
         new = relocate(ctx, estimate)
         error = float(np.linalg.norm(new.centre - estimate.centre))
@@ -67,7 +74,7 @@ def run(ctx: Context) -> str:
             save_picture(ctx, estimate)
             move_through(ctx, attempt.plan.waypoints[:1])
             return "aligned"
-        move_through(ctx, below(ctx, estimate))
+        approach(ctx, estimate)
     raise StageAbort(FailureReason.TARGET_MOVED, "the target did not settle")
 
 

@@ -103,6 +103,13 @@ class Context:
     chooser: Callable[[Context, list[Target]], Target | str | None] | None = None
     #: Where the current attempt's time goes (``states.phases``), taken with its record.
     phases: PhaseClock = field(default_factory=PhaseClock)
+    #: The height the tool travels at between targets, set by ``detect`` from the targets
+    #: it found (:func:`states.detect.travel_height`); ``None``: ``harvest.safe_z``.
+    travel_z: float | None = None
+
+    def travel_height(self) -> float:
+        """:attr:`travel_z`, or ``harvest.safe_z`` before any detection."""
+        return self.config.harvest.safe_z if self.travel_z is None else self.travel_z
 
     @classmethod
     def create(

@@ -6,6 +6,8 @@ are the obstacles below the others, so picking them first clears the way.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from harvester.hardware import HardwareError, RGBDFrame
@@ -37,6 +39,22 @@ def locate(ctx: Context) -> list[Target]:
     return perceive(frame, ctx.devices.camera_to_arm, ctx.config, ctx.detector)
 
 
+def travel_height(entries_z: Sequence[float], safe_z: float, clearance: float) -> float:
+    """The height to travel at between targets: ``clearance`` below the lowest of the
+    targets' entry heights ``entries_z`` (each plan's first waypoint, below its target's
+    bottom RoI layer, whose obstacles the plan accounts for), never below ``safe_z``;
+    ``safe_z`` when there is no target."""
+    finite = [float(z) for z in entries_z if np.isfinite(z)]
+    if not finite:
+        return float(safe_z)
+    return max(float(safe_z), min(finite) - float(clearance))
+
+
+def entry_z(ctx: Context, target: Target) -> float:
+    """The height of the first waypoint of ``target``'s plan (where its approach ends)."""
+    return float(ctx.policy.plan(target, ctx.config.separation, ctx.tool_point()).waypoints[0][2])
+
+
 def reachable(ctx: Context, target: Target) -> str | None:
     """``None`` if every waypoint of the target's plan can be reached, else why not."""
     plan = ctx.policy.plan(target, ctx.config.separation, ctx.tool_point())
@@ -66,7 +84,12 @@ def find_candidates(ctx: Context) -> list[Target]:
             ctx.attempted.append(t.centre)
             continue
         candidates.append(t)
-    ctx.log.info("detected", berries=len(targets), candidates=len(candidates))
+    h = ctx.config.harvest
+    if h.travel_from_detections:
+        ctx.travel_z = travel_height([entry_z(ctx, t) for t in targets], h.safe_z,
+                                     h.travel_clearance)
+    ctx.log.info("detected", berries=len(targets), candidates=len(candidates),
+                 travel_z=round(ctx.travel_height(), 4))
     return candidates
 
 

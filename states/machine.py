@@ -5,7 +5,8 @@ This module is the single place that decides what happens next: :data:`STATES`,
 in its own module (``states/<stage>.py``); it returns the name of the trigger to fire.
 
     idle -> detect -> align -> separate(bottom_push -> upward_zigzag [-> drag]) -> cut
-         -> retreat -> detect ...  (no target left: done; told to wait: detect again)
+         -> retreat -> detect ...  (no target left: unload the berry store -> done;
+         told to wait: detect again)
     abort (from align, separate, cut, retreat) -> detect;  any -> fault -> reset -> idle
     a requested stop (``Context.stop_requested``, from any running state) -> interrupted
          -> done
@@ -36,7 +37,18 @@ from transitions.extensions.states import Tags
 from harvester.errors import AttemptError
 from harvester.hardware import HardwareError
 from harvester.records import FailureReason
-from states import abort, align, cut, detect, fault, idle, interrupted, retreat, separate
+from states import (
+    abort,
+    align,
+    cut,
+    detect,
+    fault,
+    idle,
+    interrupted,
+    retreat,
+    separate,
+    unload,
+)
 from states.actions import StopRequested, abort_reason
 from states.context import Context
 from states.phases import PHASE_OF
@@ -64,6 +76,7 @@ STATES: list = [
     "cut",
     "retreat",
     "abort",
+    "unload",
     "fault",
     "done",
     "interrupted",
@@ -81,6 +94,7 @@ TAGS: dict[str, tuple[str, ...]] = {
     "cut": ("running", "attempt"),
     "retreat": ("running", "attempt"),
     "abort": ("running",),
+    "unload": ("running",),
     "fault": ("terminal",),
     "done": ("terminal",),
 }
@@ -104,7 +118,8 @@ def _with_tags(states: list) -> list:
 TRANSITIONS: list[dict] = [
     {"trigger": "start", "source": "idle", "dest": "detect"},
     {"trigger": "target_found", "source": "detect", "dest": "align"},
-    {"trigger": "finished", "source": "detect", "dest": "done"},
+    {"trigger": "finished", "source": "detect", "dest": "unload"},
+    {"trigger": "unloaded", "source": "unload", "dest": "done"},
     # the chooser (a coordinator) said wait: look again, through the machine, so that a
     # stop or a pause (the ``on_enter`` hook) is honoured between looks
     {"trigger": "look_again", "source": "detect", "dest": "detect"},
@@ -134,6 +149,7 @@ STAGES: dict[str, Callable[[Context], str | None]] = {
     "cut": cut.run,
     "retreat": retreat.run,
     "abort": abort.run,
+    "unload": unload.run,
     "fault": fault.run,
     "interrupted": interrupted.run,
 }

@@ -300,6 +300,12 @@ def float32_wire(config: Config, **options: Any):
         def cut(self) -> None:
             gripper.cut()
 
+        def store(self) -> None:
+            gripper.store()
+
+        def unload(self) -> None:
+            gripper.unload()
+
         def read(self) -> GripperReading:
             r = gripper.read()
             offset = f32(r.berry_offset) if r.berry_present else np.zeros(2)

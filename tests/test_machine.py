@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import structlog
 from fakes.cycle import Sphere, rig
@@ -15,12 +17,26 @@ from states.policies import get_policy
 CONFIG = Config()
 
 
-def make(tmp_path, spheres, policy="paper", **kw):
-    r = rig(spheres, CONFIG, **kw)
+def make(tmp_path, spheres, policy="paper", config=CONFIG, **kw):
+    r = rig(spheres, config, **kw)
     store = AttemptStore(tmp_path / "h.db", clock=r.world.clock)
     run = store.start_run("fake", policy)
-    ctx = Context.create(CONFIG, r.devices, get_policy(policy), store, run, structlog.get_logger())
+    ctx = Context.create(config, r.devices, get_policy(policy), store, run, structlog.get_logger())
     return r, store, HarvestMachine(ctx)
+
+
+def with_store(capacity):
+    return dataclasses.replace(
+        CONFIG, gripper=dataclasses.replace(CONFIG.gripper, store_capacity=capacity))
+
+
+def punnet_visits(m):
+    """A list that collects, per motion, whether it ends at the punnet."""
+    punnet = np.array(m.ctx.config.harvest.punnet)
+    visits = []
+    m.ctx.before_motion = lambda ctx, path: visits.append(
+        bool(np.linalg.norm(path[-1] - punnet) < 1e-6))
+    return visits
 
 
 def berry(x, y, z, r=0.015):
@@ -39,7 +55,7 @@ def test_two_isolated_berries_are_picked_in_order(tmp_path):
     r, store, m = make(tmp_path, [berry(0.06, 0.40, 0.32), berry(-0.04, 0.42, 0.28)])
     assert m.run() == "done"
     cycle = ["detect", "align", "separate.bottom_push", "separate.upward_zigzag", "cut", "retreat"]
-    assert compact(m.ctx.history) == ["idle", *cycle, *cycle, "detect"]
+    assert compact(m.ctx.history) == ["idle", *cycle, *cycle, "detect", "unload"]
     assert [res.success for res in m.ctx.results] == [True, True]
     # Lowest first.
     assert m.ctx.results[0].target_centre[2] < m.ctx.results[1].target_centre[2]
@@ -58,8 +74,50 @@ def test_blind_gripper_aborts_and_the_next_target_is_tried(tmp_path):
     assert [a.failure_reason for a in recs] == ["berry_not_entered"] * 2
     assert [a.failure_stage for a in recs] == ["central"] * 2
     assert recs[0].stages["bottom"].outcome is Outcome.SUCCESS
-    # The arm ended safe: below the canopy, at the travel height.
-    assert r.arm.tool()[2] <= CONFIG.harvest.safe_z + 1e-6
+    # The arm ended safe: below the canopy, at the travel height (from the detections:
+    # below the lowest berry's bottom layer, above safe_z).
+    assert CONFIG.harvest.safe_z < m.ctx.travel_height() < 0.28 - 0.015
+    assert r.arm.tool()[2] <= m.ctx.travel_height() + 1e-6
+
+
+def test_berries_go_to_the_store_and_to_the_punnet_once_at_the_end(tmp_path):
+    r, _, m = make(tmp_path, [berry(0.06, 0.40, 0.32), berry(-0.04, 0.42, 0.28)])
+    visits = punnet_visits(m)
+    assert m.run() == "done"
+    assert [res.success for res in m.ctx.results] == [True, True]
+    assert visits.count(True) == 1 and visits[-1]  # only the unload at the end
+    assert r.gripper.stored == 0  # emptied there
+    assert np.allclose(r.arm.tool(), CONFIG.harvest.punnet, atol=1e-6)
+
+
+def test_a_full_store_is_emptied_at_the_punnet_before_the_next_target(tmp_path):
+    r, _, m = make(tmp_path, [berry(0.06, 0.40, 0.32), berry(-0.04, 0.42, 0.28)],
+                       config=with_store(1))
+    visits = punnet_visits(m)
+    assert m.run() == "done"
+    assert [res.success for res in m.ctx.results] == [True, True]
+    assert visits.count(True) == 2  # after each pick (the store takes one)
+    assert compact(m.ctx.history)[-2:] == ["detect", "unload"]
+    assert r.gripper.stored == 0
+
+
+def test_without_a_store_every_berry_goes_to_the_punnet_in_the_cup(tmp_path):
+    r, _, m = make(tmp_path, [berry(0.06, 0.40, 0.32), berry(-0.04, 0.42, 0.28)],
+                       config=with_store(0))
+    visits = punnet_visits(m)
+    assert m.run() == "done"
+    assert [res.success for res in m.ctx.results] == [True, True]
+    assert visits.count(True) == 2 and r.gripper.stored == 0
+    assert r.world.held is None  # released from the cup at the punnet
+
+
+def test_a_berry_the_store_does_not_take_goes_to_the_punnet_in_the_cup(tmp_path):
+    r, _, m = make(tmp_path, [berry(0.0, 0.40, 0.30)])
+    r.gripper.store = lambda: None  # a store that never takes the berry
+    visits = punnet_visits(m)
+    assert m.run() == "done"
+    (res,) = m.ctx.results
+    assert res.success and visits.count(True) == 1 and r.world.held is None
 
 
 def test_fingers_that_cannot_close_abort_in_the_top_stage(tmp_path):

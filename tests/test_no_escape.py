@@ -59,12 +59,13 @@ def test_a_frame_one_row_short_during_align_aborts_and_retreats(tmp_path) -> Non
     r, store, m = make(tmp_path)
     short_frames(r.camera, {2})  # 1: detect; 2: align's re-localisation
     assert m.run() == "done"
-    assert compact(m.ctx.history) == ["idle", "detect", "align", "abort", "detect"]
+    assert compact(m.ctx.history) == ["idle", "detect", "align", "abort", "detect", "unload"]
     (rec,) = store.attempts()
     assert rec.outcome is Outcome.FAILURE
     assert rec.failure_reason == "bad_frame" and rec.failure_stage == "before"
     assert rec.stages["whole"].outcome is Outcome.FAILURE
-    assert r.arm.tool()[2] <= SAFE_Z + 1e-6  # retreated below the canopy
+    assert SAFE_Z <= m.ctx.travel_height() < 0.30 - 0.015  # below the berry's bottom
+    assert r.arm.tool()[2] <= m.ctx.travel_height() + 1e-6  # retreated below the canopy
     assert r.gripper.opening == 1.0
     assert m.ctx.fault is None and m.ctx.attempt is None
 

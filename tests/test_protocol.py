@@ -15,6 +15,9 @@ from drivers.protocol import (
     MAX_ENCODED,
     MESSAGE_TYPES,
     PROTOCOL_VERSION,
+    STATE_BERRY,
+    STATE_STORED_MAX,
+    STATE_STORED_SHIFT,
     Ack,
     DeviceHeartbeat,
     Enable,
@@ -24,6 +27,8 @@ from drivers.protocol import (
     FrameDecoder,
     FrameError,
     GripperStateMsg,
+    GripperStore,
+    GripperUnload,
     Heartbeat,
     Hello,
     HelloReply,
@@ -73,6 +78,23 @@ def test_hello_carries_version_and_heartbeat_timeout() -> None:
     assert frame == Frame(Hello(PROTOCOL_VERSION, 0.3), 7, 0)
     with pytest.raises(ValueError, match="heartbeat_timeout"):
         Hello(heartbeat_timeout=100.0).pack()
+
+
+@given(st.booleans(), st.integers(0, STATE_STORED_MAX))
+def test_gripper_state_carries_the_store_count_in_flag_bits_4_to_7(present: bool,
+                                                                    stored: int) -> None:
+    flags = (STATE_BERRY if present else 0) | stored << STATE_STORED_SHIFT
+    msg = GripperStateMsg(1.0, (0.1, 0.2, 0.3), (0.0, 0.0), 0.5, flags, 0, "")
+    back = decode_frame(encode_frame(msg, 7)[:-1]).message
+    assert back.stored == stored and bool(back.flags & STATE_BERRY) == present
+    # a host that predates the store reads the berry flag as before
+    assert (back.flags & 0x01) == (1 if present else 0)
+
+
+def test_store_and_unload_are_empty_commands() -> None:
+    for cls, code in ((GripperStore, 0x0A), (GripperUnload, 0x0B)):
+        assert cls.COMMAND and int(cls.TYPE) == code and cls().pack() == b""
+        assert MESSAGE_TYPES[cls.TYPE] is cls
 
 
 def test_setpoint_layout_is_nine_little_endian_float32() -> None:
@@ -142,7 +164,7 @@ messages: st.SearchStrategy[Message] = st.one_of(
     st.builds(Heartbeat, f64),
     st.builds(DeviceHeartbeat, f64, u32, u32, u32, u32),
     st.builds(JointStateMsg, f64, vec3, vec3, st.integers(0, 15), text),
-    st.builds(GripperStateMsg, f64, vec3, st.tuples(f32, f32), f32, st.integers(0, 1),
+    st.builds(GripperStateMsg, f64, vec3, st.tuples(f32, f32), f32, st.integers(0, 255),
               st.integers(0, 3), text),
     st.builds(FaultReport, st.sampled_from([int(s) for s in FaultSource]), st.booleans(),
               text),

@@ -138,6 +138,22 @@ def test_gripper_commands_and_telemetry(rig: Rig) -> None:
     assert rig.hand.commands == ["close", "cut", "open"]
 
 
+def test_the_berry_store_over_the_wire(rig: Rig) -> None:
+    """GRIPPER_STORE / GRIPPER_UNLOAD reach the gripper; the store count comes back in the
+    GRIPPER_STATE flags."""
+    assert rig.gripper.wait_reading().stored == 0
+    for n in (1, 2):
+        rig.hand.berry_present = True
+        rig.gripper.store()
+        assert wait_for(lambda n=n: rig.gripper.read().stored == n)
+        assert not rig.gripper.read().berry_present
+    rig.gripper.store()  # an empty cup: nothing more in the store
+    rig.gripper.unload()
+    assert wait_for(lambda: rig.gripper.read().stored == 0)
+    assert rig.hand.commands == ["store", "store", "store", "unload"]
+
+
+
 # ----- non-finite telemetry ------------------------------------------------------------------
 
 

@@ -162,6 +162,52 @@ def test_the_closed_cup_carries_the_cut_berry_and_delivers_it_when_opened(robot:
     assert np.all(np.isfinite(w.data.qpos)) and np.all(np.abs(w.data.qvel) < 50)
 
 
+def test_a_stored_berry_leaves_the_cup_and_the_store_empties_over_the_punnet(
+    robot: SimRobot,
+) -> None:
+    bid = _lone_ripe(robot.world)
+    _swallow(robot, robot.world.berry_position(bid))
+    g = robot.gripper
+    g.store()  # nothing cut yet: nothing to store
+    robot.advance(0.4)
+    assert g.read().stored == 0 and g.read().berry_present
+    g.close()
+    robot.advance(0.6)
+    g.cut()
+    robot.advance(0.4)
+    assert bid in robot.world.held
+    g.store()
+    robot.advance(g.geometry.store_time - 0.05)
+    assert g.read().stored == 0  # not yet
+    robot.advance(0.1)
+    reading = g.read()
+    assert reading.stored == 1 and not reading.berry_present
+    assert bid not in robot.world.held and bid in robot.world.retired
+    assert bid not in robot.truth.inside_gripper()
+    assert g.stored == [bid] and g.stored_mass == pytest.approx(robot.world.scene.berry(bid).mass)
+    g.open()  # the fingers open on an empty cup: the store keeps its berry
+    robot.advance(0.5)
+    assert g.read().stored == 1
+    g.unload()
+    robot.advance(g.geometry.unload_time + 0.01)
+    assert g.read().stored == 0 and g.unloaded == [bid] and g.stored_mass == 0.0
+
+
+def test_a_full_store_takes_no_more(robot: SimRobot) -> None:
+    bid = _lone_ripe(robot.world)
+    g = robot.gripper
+    g.stored = list(range(1000, 1000 + g.geometry.store_capacity))  # full
+    _swallow(robot, robot.world.berry_position(bid))
+    g.close()
+    robot.advance(0.6)
+    g.cut()
+    robot.advance(0.4)
+    g.store()
+    robot.advance(g.geometry.store_time + 0.05)
+    assert bid in robot.world.held and g.read().berry_present  # still in the cup
+    assert g.read().stored == g.geometry.store_capacity
+
+
 def test_with_the_fingers_open_the_cutter_cuts_nothing(robot: SimRobot) -> None:
     """The blade works between the closed fingertips: a cut with the fingers open (or held
     open by an obstacle) closes on nothing."""

@@ -11,6 +11,7 @@ import numpy as np
 
 from harvester.config import MotionConfig
 from harvester.motion.blending import blend
+from harvester.motion.joint_move import JointMove, plan_joint_move
 from harvester.motion.joint_trajectory import JointTrajectory
 from harvester.motion.limits import MotionLimits
 from harvester.motion.path import DUP_EPS, clean_path
@@ -53,6 +54,12 @@ class TrajectoryPlanner:
         )
 
     # ------------------------------------------------------------------ public
+    def plan_joint(self, start: np.ndarray, goal: np.ndarray) -> JointMove:
+        """A joint-interpolated rest-to-rest move from joint position ``start`` to the tool
+        point ``goal`` (:mod:`harvester.motion.joint_move`): only the joint limits (times
+        ``limit_margin``) bind, and the tool's ``(x, y)`` follows an arc, not a line."""
+        return plan_joint_move(self.kinematics, self.limits, start, goal, self.limit_margin)
+
     def plan(
         self, waypoints: np.ndarray, elbow: Elbow | None = None, stops: Sequence[int] = ()
     ) -> JointTrajectory:

@@ -97,6 +97,7 @@ class FakeGripper:
         self.cutter = CutterState.IDLE
         self.blind = blind
         self.block_fingers = block_fingers
+        self.stored = 0
 
     def _inside(self) -> Sphere | None:
         if self.world.held is not None:
@@ -128,11 +129,21 @@ class FakeGripper:
             self.world.held = s
         self.cutter = CutterState.DONE
 
+    def store(self) -> None:
+        """The held (cut) sphere goes into the store."""
+        if self.world.held is not None:
+            self.world.held = None
+            self.stored += 1
+
+    def unload(self) -> None:
+        self.stored = 0
+
     def read(self) -> GripperReading:
         s = None if self.blind else self._inside()
         offset = np.zeros(2) if s is None else s.centre[:2] - self.arm.tool()[:2]
         return GripperReading(
-            np.zeros(4), s is not None, offset, self.opening, self.cutter, self.world.time
+            np.zeros(4), s is not None, offset, self.opening, self.cutter, self.world.time,
+            stored=self.stored,
         )
 
 

@@ -18,9 +18,9 @@ import numpy as np
 from harvester.app.coordinator.transport import Transport
 from harvester.hardware import HardwareError
 from harvester.perception.pipeline import Target
-from states.actions import StageAbort, move_through
+from states.actions import StageAbort
 from states.context import AGAIN, Context
-from states.retreat import down_and_away
+from states.retreat import to_punnet
 
 #: How close [m] the tool must be to the punnet to count as out of the way there.
 AT_PUNNET = 0.01
@@ -58,7 +58,7 @@ class ArmClient:
         punnet = np.array(ctx.config.harvest.punnet, dtype=float)
         if np.linalg.norm(ctx.tool_point() - punnet) > AT_PUNNET:
             try:
-                move_through(ctx, down_and_away(ctx))
+                to_punnet(ctx, straight=True)
             except (StageAbort, HardwareError) as exc:  # it stays where it is (and says so)
                 ctx.log.warning("coordinator_move_failed", arm=self.arm, error=str(exc))
 
