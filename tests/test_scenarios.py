@@ -281,6 +281,8 @@ def test_an_injected_sensor_fault_aborts_safely_and_the_next_target_is_tried(
                 "tool": ctx.tool_point(),
                 "opening": ctx.devices.gripper.read().finger_opening,
                 "arm": ctx.devices.arm.read_state(),
+                "travel": ctx.travel_height(),
+                "lowest": min(p[2] for p in robot.truth.berry_positions().values()),
             }
 
     run = harvest(tmp_path, hook=fault, scenario="two_ripe")
@@ -288,7 +290,9 @@ def test_an_injected_sensor_fault_aborts_safely_and_the_next_target_is_tried(
     assert first.failure_reason == "berry_not_entered" and first.failure_stage == "central"
     assert run.attempt_states(0) == [*ATTEMPT_STATES, "abort"]
     after = run.seen["after"]
-    assert after["tool"][2] <= Config().harvest.safe_z + 1e-3  # retreated below the plants
+    # retreated below the plants: to the travel height, below every berry
+    assert after["tool"][2] <= after["travel"] + 1e-3
+    assert Config().harvest.safe_z <= after["travel"] < after["lowest"] - 0.02
     assert after["opening"] > 0.9 and not after["arm"].fault and not after["arm"].estop
     assert np.all(np.abs(after["arm"].velocity) < 5e-3)  # at rest (servo lag settling)
     assert second.outcome is Outcome.SUCCESS  # the next target is attempted (and picked)
@@ -313,14 +317,18 @@ def test_a_frame_one_row_short_during_align_aborts_and_retreats(tmp_path: Path) 
 
             camera.capture = once
         if state == "detect" and "short" in seen and "after" not in seen:
-            seen["after"] = {"tool": ctx.tool_point(), "arm": ctx.devices.arm.read_state()}
+            seen["after"] = {"tool": ctx.tool_point(), "arm": ctx.devices.arm.read_state(),
+                             "travel": ctx.travel_height(),
+                             "lowest": min(p[2] for p in robot.truth.berry_positions().values())}
 
     run = harvest(tmp_path, hook=shorten, scenario="isolated")
     (rec,) = run.records
     assert rec.failure_reason == "bad_frame" and rec.failure_stage == "before"
     assert run.attempt_states(0) == ["align", "abort"]
     after = run.seen["after"]
-    assert after["tool"][2] <= Config().harvest.safe_z + 1e-3  # retreated below the plants
+    # retreated below the plants: to the travel height, below every berry
+    assert after["tool"][2] <= after["travel"] + 1e-3
+    assert Config().harvest.safe_z <= after["travel"] < after["lowest"] - 0.02
     assert not after["arm"].fault and not after["arm"].estop
     assert run.summary["final_state"] == "done" and run.robot.truth.cut() == []
     assert_recorded(run)
