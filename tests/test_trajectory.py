@@ -257,7 +257,8 @@ def test_ruckig_calls_use_no_waypoints_and_print_nothing(monkeypatch, capfd) -> 
         pick_path()
     )
     assert traj.duration > 0
-    assert calls["calculate"] >= traj.n_segments
+    # at most one call per segment (identical segments share one profile), at least one
+    assert 1 <= calls["calculate"] <= traj.n_segments
     out, err = capfd.readouterr()
     assert out == "" and err == ""
 

@@ -5,9 +5,12 @@ While both segments of a corner run, the tool moves on the superposition of the 
 straight motions, which rounds the corner inside the angle; the overlap is the largest that
 keeps within the blend tolerance of the corner and the polyline and within every limit.
 
-The search evaluates the profiles through :class:`_Table`, the per-phase coefficients of
-all segments flattened once per call of :func:`blend`: the same formulas, in the same
-floating-point order, as :meth:`Profiles.evaluate`, with fewer array operations.
+The search evaluates the profiles through :class:`~harvester.motion.profiles.FlatProfiles`,
+the per-phase coefficients of all segments flattened once per call of :func:`blend`, and
+the joints through :meth:`ScaraKinematics._ik_rates`, inverse kinematics and joint rates in
+one pass over coordinate rows: the same formulas, in the same floating-point order, as
+:meth:`Profiles.evaluate`, :meth:`ScaraKinematics._ik_many_unchecked` and
+:meth:`ScaraKinematics.joint_derivatives`, with fewer array operations.
 """
 
 from __future__ import annotations
@@ -17,12 +20,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from harvester.motion.limits import MotionLimits, worst_usage
-from harvester.motion.profiles import Profiles
+from harvester.motion.limits import MotionLimits, order_usage
+from harvester.motion.profiles import FlatProfiles, Profiles
 from harvester.motion.scara import Elbow, ScaraKinematics
 
 _BLEND_SAMPLES = 16  # uniform time samples per overlap window in the blend search
 _BLEND_CANDIDATES = 2.0 ** (-np.arange(12) / 2.0)  # overlap candidates, fractions of the max
+_LADDER_PARTS = (slice(0, 6), slice(6, None))  # candidates evaluated per geometric call
 _BLEND_ITERATIONS = 4  # bisection steps refining the best geometric candidate
 _BLEND_LIMIT_ITERATIONS = 4  # bisection steps when a blend exceeds a limit
 _BLEND_TINY = 0.02  # fraction of the geometric overlap that must be within limits to blend
@@ -31,6 +35,7 @@ _BLEND_TINY = 0.02  # fraction of the geometric overlap that must be within limi
 _GEOMETRY_DEPTH = 2
 _LIMIT_DEPTH = 2
 _SWITCH_EPS = 1e-9  # s: limit samples on both sides of every phase switch
+_PLUS_MINUS_EPS = np.array([[-_SWITCH_EPS], [_SWITCH_EPS]])  # x - eps is x + (-eps) exactly
 # uniform window fractions for the ladder, the bisection and the closest approach
 _FRACTIONS = {m: np.linspace(0.0, 1.0, m) for m in (_BLEND_SAMPLES // 2, _BLEND_SAMPLES,
                                                     8 * _BLEND_SAMPLES)}
@@ -38,73 +43,36 @@ _FRACTIONS = {m: np.linspace(0.0, 1.0, m) for m in (_BLEND_SAMPLES // 2, _BLEND_
 
 @dataclass(frozen=True, eq=False)
 class _Table:
-    """Profiles flattened for fast evaluation: per phase (row ``7 k + i``) its start time,
-    position, velocity, acceleration and jerk; per segment the six inner switch times
-    (``inner[i]``, ``(6, n)``), duration and length; per corner ``cos`` and ``sin`` of its
-    turn."""
+    """What the search needs of the segments, laid out once per call of :func:`blend`: the
+    flattened profiles, the phase starts ``bounds`` ``(n, 8)`` (and per corner those of
+    both its segments, ``pairs`` ``(n - 1, 16)``), durations and lengths, the corner points
+    ``ct`` ``(3, n + 1)`` and directions ``ut`` ``(3, n)`` as coordinate rows, and per
+    corner ``cos`` and ``sin`` of its turn."""
 
-    start: np.ndarray
-    p0: np.ndarray
-    v0: np.ndarray
-    a0: np.ndarray
-    jerk: np.ndarray
-    inner: np.ndarray
+    prof: FlatProfiles
     duration: np.ndarray
     length: np.ndarray
     bounds: np.ndarray
+    pairs: np.ndarray
+    ct: np.ndarray
+    ut: np.ndarray
     cos: np.ndarray
     sin: np.ndarray
 
 
-def _table(profiles: Profiles, u: np.ndarray) -> _Table:
+def _table(profiles: Profiles, corners: np.ndarray, u: np.ndarray) -> _Table:
     cos = np.clip(np.sum(u[:-1] * u[1:], axis=1), -1.0, 1.0)
     return _Table(
-        start=np.ascontiguousarray(profiles.bounds[:, :7]).reshape(-1),
-        p0=np.ascontiguousarray(profiles.p0).reshape(-1),
-        v0=np.ascontiguousarray(profiles.v0).reshape(-1),
-        a0=np.ascontiguousarray(profiles.a0).reshape(-1),
-        jerk=np.ascontiguousarray(profiles.jerk).reshape(-1),
-        inner=np.ascontiguousarray(profiles.bounds[:, 1:7].T),
+        prof=FlatProfiles.of(profiles),
         duration=profiles.duration,
         length=profiles.length,
         bounds=profiles.bounds,
+        pairs=np.concatenate((profiles.bounds[:-1], profiles.bounds[1:]), axis=1),
+        ct=np.ascontiguousarray(corners.T),
+        ut=np.ascontiguousarray(u.T),
         cos=cos,
         sin=np.sqrt(1.0 - cos * cos),
     )
-
-
-def _phase(tab: _Table, rows: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Clamped local times ``tc`` and flat phase rows of segments ``rows`` at ``tau``."""
-    tc = np.clip(tau, 0.0, tab.duration[rows])
-    idx = (tc >= tab.inner[0][rows]).astype(np.intp)
-    for col in tab.inner[1:]:
-        idx += tc >= col[rows]
-    return tc, rows * 7 + idx
-
-
-def _position(tab: _Table, rows: np.ndarray, tau: np.ndarray) -> np.ndarray:
-    """``s`` of :meth:`Profiles.evaluate`, bit for bit."""
-    tc, flat = _phase(tab, rows, tau)
-    dt = tc - tab.start[flat]
-    s = tab.p0[flat] + dt * (tab.v0[flat] + dt * (tab.a0[flat] / 2.0 + dt * tab.jerk[flat] / 6.0))
-    return np.where(tau >= tab.duration[rows], tab.length[rows], s)
-
-
-def _state(
-    tab: _Table, rows: np.ndarray, tau: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """``s, ds, d2s, d3s`` of :meth:`Profiles.evaluate`, bit for bit."""
-    tc, flat = _phase(tab, rows, tau)
-    dt = tc - tab.start[flat]
-    j, a, v = tab.jerk[flat], tab.a0[flat], tab.v0[flat]
-    s = tab.p0[flat] + dt * (v + dt * (a / 2.0 + dt * j / 6.0))
-    sd = v + dt * (a + dt * j / 2.0)
-    sdd = a + dt * j
-    dur = tab.duration[rows]
-    done = tau >= dur
-    moving = ~(done | (tau <= 0.0))
-    s = np.where(done, tab.length[rows], s)
-    return s, np.where(moving, sd, 0.0), np.where(moving, sdd, 0.0), np.where(moving, j, 0.0)
 
 
 def blend(
@@ -127,7 +95,7 @@ def blend(
     that overlap and a tiny one; a corner whose tiny overlap already exceeds a limit stops
     (a stop always qualifies).
     """
-    tab = _table(profiles, u)
+    tab = _table(profiles, corners, u)
     # corners with bit-identical profiles and turn have identical geometric overlaps (as
     # zig-zags often do): search once per class
     rep, same = _geometry_classes(profiles, tab)
@@ -138,15 +106,13 @@ def blend(
         # barely overlapping (e.g. two jerk phases adding up) stops instead
         m = len(pending)
         both = np.concatenate((overlap[pending], _BLEND_TINY * overlap[pending]))
-        good = _within_limits(
-            kinematics, tab, corners, u, side, lim, np.concatenate((pending, pending)), both
-        )
+        good = _within_limits(kinematics, tab, side, lim, np.concatenate((pending, pending)), both)
         ok_full, ok_tiny = good[:m], good[m:]
         overlap[pending[~ok_tiny]] = 0.0
         failed = pending[ok_tiny & ~ok_full]
         # bisection between the tiny overlap (within limits) and the failed one
         overlap[failed] = _bisect(
-            lambda i, x: _within_limits(kinematics, tab, corners, u, side, lim, failed[i], x),
+            lambda i, x: _within_limits(kinematics, tab, side, lim, failed[i], x),
             _BLEND_TINY * overlap[failed], overlap[failed], _BLEND_LIMIT_ITERATIONS,
             _LIMIT_DEPTH,
         )
@@ -185,10 +151,20 @@ def _geometric_overlap(tab: _Table, tolerance: float, k: np.ndarray) -> np.ndarr
     c = len(k)
     rows = np.arange(c)
     hi = 0.5 * np.minimum(tab.duration[k], tab.duration[k + 1])
-    g = len(_BLEND_CANDIDATES)
     cand = hi[:, None] * _BLEND_CANDIDATES[None, :]  # (c, g), descending
-    ok, _ = _geometry(tab, tolerance, np.repeat(k, g), cand.reshape(-1), _BLEND_SAMPLES // 2)
-    ok = ok.reshape(c, g)
+    # the ladder in two halves, the larger candidates first: the smaller ones only for
+    # the corners where none of those is within the tolerance (only the first one that
+    # is counts, and most corners have one there)
+    ok = np.zeros(cand.shape, dtype=bool)
+    todo = rows
+    for part in _LADDER_PARTS:
+        if len(todo) == 0:
+            break
+        sub = cand[todo, part]
+        good, _ = _geometry(tab, tolerance, np.repeat(k[todo], sub.shape[1]), sub.reshape(-1),
+                            _BLEND_SAMPLES // 2)
+        ok[todo, part] = good.reshape(sub.shape)
+        todo = todo[~ok[todo].any(axis=1)]
     first = np.argmax(ok, axis=1)
     found = ok[rows, first]
     lo = np.where(found, cand[rows, first], 0.0)
@@ -214,48 +190,78 @@ def _bisect(
     n = len(lo)
     if n == 0:
         return lo.copy()
-    rows = np.arange(n)
     done = 0
     while done < steps:
         d = min(depth, steps - done)
-        lows, highs, mids = lo[:, None], hi[:, None], []
-        for level in range(d):  # node i of a level has children 2 i (fails), 2 i + 1 (holds)
-            mid = 0.5 * (lows + highs)
-            mids.append(mid)
-            if level + 1 < d:
-                lows = np.stack((lows, mid), axis=2).reshape(n, -1)
-                highs = np.stack((mid, highs), axis=2).reshape(n, -1)
+        mids = _tree(lo, hi, d)
         every = np.concatenate(mids, axis=1)  # (n, 2^d - 1)
-        good = predicate(np.repeat(rows, every.shape[1]), every.reshape(-1)).reshape(n, -1)
-        node = np.zeros(n, dtype=np.intp)
-        first = 0
-        for level in range(d):
-            holds = good[rows, first + node]
-            mid = mids[level][rows, node]
-            lo = np.where(holds, mid, lo)
-            hi = np.where(holds, hi, mid)
-            node = 2 * node + holds
-            first += 1 << level
+        good = predicate(np.repeat(np.arange(n), every.shape[1]), every.reshape(-1))
+        lo, hi = _descend(lo, hi, mids, good.reshape(n, -1))
         done += d
     return lo
+
+
+def _tree(lo: np.ndarray, hi: np.ndarray, d: int) -> list[np.ndarray]:
+    """The midpoints of the first ``d`` levels of every item's bisection tree between
+    ``lo`` and ``hi``, ``(n, 2^level)`` per level: node ``i`` of a level has the children
+    ``2 i`` (where its midpoint fails) and ``2 i + 1`` (where it holds)."""
+    n = len(lo)
+    lows, highs, mids = lo[:, None], hi[:, None], []
+    for level in range(d):
+        mid = 0.5 * (lows + highs)
+        mids.append(mid)
+        if level + 1 < d:
+            lows = np.stack((lows, mid), axis=2).reshape(n, -1)
+            highs = np.stack((mid, highs), axis=2).reshape(n, -1)
+    return mids
+
+
+def _descend(
+    lo: np.ndarray, hi: np.ndarray, mids: list[np.ndarray], good: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``lo`` and ``hi`` after walking down the tree of midpoints ``mids`` (:func:`_tree`)
+    by what the predicate says at them, ``good`` ``(n, 2^d - 1)``, level by level."""
+    rows = np.arange(len(lo))
+    node = np.zeros(len(lo), dtype=np.intp)
+    first = 0
+    for level, level_mids in enumerate(mids):
+        holds = good[rows, first + node]
+        mid = level_mids[rows, node]
+        lo = np.where(holds, mid, lo)
+        hi = np.where(holds, hi, mid)
+        node = 2 * node + holds
+        first += 1 << level
+    return lo, hi
 
 
 def _distances(
     tab: _Table, k: np.ndarray, overlap: np.ndarray, m: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Window times ``sigma`` ``(len(k), m)`` and, at them, the distances ``ra`` that
-    segment ``k`` still has to go and ``rb`` that ``k + 1`` has gone."""
-    sigma = overlap[:, None] * _FRACTIONS[m][None, :]
-    ka = np.repeat(k, m)
+    """Window times ``sigma`` ``(len(k), m)`` and, at them (flat, ``len(k) m``), the
+    distances ``ra`` that segment ``k`` still has to go and ``rb`` that ``k + 1`` has
+    gone."""
+    sigma = np.multiply.outer(overlap, _FRACTIONS[m])
+    ka = k.repeat(m)
     sig = sigma.reshape(-1)
-    sa = _position(tab, ka, np.repeat(tab.duration[k] - overlap, m) + sig)
-    sb = _position(tab, ka + 1, sig)
-    ra = (tab.length[ka] - sa).reshape(len(k), m)
-    return sigma, ra, sb.reshape(len(k), m)
+    n_s = len(sig)
+    start = (tab.duration.take(k) - overlap).repeat(m)
+    start += sig
+    s = tab.prof.position(np.concatenate((ka, ka + 1)), np.concatenate((start, sig)))
+    ra = tab.length.take(ka)
+    ra -= s[:n_s]
+    return sigma, ra, s[n_s:]
 
 
 def _to_corner(ra: np.ndarray, rb: np.ndarray, cos: np.ndarray) -> np.ndarray:
-    return np.sqrt(np.maximum(ra * ra + rb * rb - 2.0 * ra * rb * cos, 0.0))
+    """``sqrt(max(ra^2 + rb^2 - 2 ra rb cos, 0))``, same-shape operands, in place."""
+    d = ra * ra
+    d += rb * rb
+    t = ra * 2.0
+    t *= rb
+    t *= cos
+    d -= t
+    np.maximum(d, 0.0, out=d)
+    return np.sqrt(d, d)
 
 
 def _geometry(
@@ -273,13 +279,14 @@ def _geometry(
     from ``ra``, ``rb`` and ``cos = u_k . u_{k+1}`` alone.
     """
     _, ra, rb = _distances(tab, k, overlap, m)
-    cos, sin = tab.cos[k][:, None], tab.sin[k][:, None]
+    cos, sin = tab.cos.take(k).repeat(m), tab.sin.take(k).repeat(m)
     to_corner = _to_corner(ra, rb, cos)
     # distance to segment k (points C - t u_k, t >= 0) and to segment k + 1
     d_a = np.where(ra - rb * cos >= 0.0, rb * sin, to_corner)
     d_b = np.where(rb - ra * cos >= 0.0, ra * sin, to_corner)
-    dev = np.minimum(d_a, d_b)
-    ok = (np.min(to_corner, axis=1) <= tolerance) & (np.max(dev, axis=1) <= tolerance)
+    dev = np.minimum(d_a, d_b, out=d_a).reshape(len(k), m)
+    to_corner = to_corner.reshape(len(k), m)
+    ok = (to_corner.min(axis=1) <= tolerance) & (dev.max(axis=1) <= tolerance)
     return ok, to_corner
 
 
@@ -293,7 +300,7 @@ def _closest(tab: _Table, same: np.ndarray, overlap: np.ndarray, m: int) -> np.n
     first, which = _classes([row.tobytes() for row in pairs])
     k = blended[first]
     sigma, ra, rb = _distances(tab, k, overlap[k], m)
-    to_corner = _to_corner(ra, rb, tab.cos[k][:, None])
+    to_corner = _to_corner(ra, rb, tab.cos.take(k).repeat(m)).reshape(len(k), m)
     closest[blended] = sigma[np.arange(len(k)), np.argmin(to_corner, axis=1)][which]
     return closest
 
@@ -301,44 +308,63 @@ def _closest(tab: _Table, same: np.ndarray, overlap: np.ndarray, m: int) -> np.n
 def _within_limits(
     kinematics: ScaraKinematics,
     tab: _Table,
-    corners: np.ndarray,
-    u: np.ndarray,
     side: Elbow,
     lim: MotionLimits,
     k: np.ndarray,
     overlap: np.ndarray,
 ) -> np.ndarray:
     """Whether the blends of corners ``k`` with overlaps ``overlap`` stay reachable and
-    within every limit."""
-    offset = tab.duration[k] - overlap  # local time of segment k at the window start
-    # uniform samples plus both sides of every phase switch of either profile inside the
-    # window: the 1-D jerks are constant between switches, so no short piece is missed
-    switches = np.concatenate((tab.bounds[k] - offset[:, None], tab.bounds[k + 1]), axis=1)
-    extra = np.concatenate((switches - _SWITCH_EPS, switches + _SWITCH_EPS), axis=1)
-    inside = (extra > 0.0) & (extra < overlap[:, None])
-    e_row = np.nonzero(inside)[0]
-    n_u = len(_FRACTIONS[_BLEND_SAMPLES])
-    row = np.concatenate((np.repeat(np.arange(len(k)), n_u), e_row))  # sample -> blend
-    sig = np.concatenate(((overlap[:, None] * _FRACTIONS[_BLEND_SAMPLES][None, :]).reshape(-1),
-                          extra[inside]))
-    ka = k[row]
+    within every limit: sampled uniformly plus on both sides of every phase switch of
+    either profile inside the window (the 1-D jerks are constant between switches, so no
+    short piece is missed)."""
+    m = len(k)
+    offset = tab.duration.take(k) - overlap  # local time of segment k at the window start
+    switches = np.take(tab.pairs, k, axis=0)  # phase starts of segments k and k + 1
+    switches[:, :8] -= offset[:, None]
+    extra = (switches[:, None, :] + _PLUS_MINUS_EPS).reshape(m, -1)  # (s - eps, s + eps)
+    at = np.flatnonzero((extra > 0.0) & (extra < overlap[:, None]))
+    uniform = _FRACTIONS[_BLEND_SAMPLES]
+    row = np.concatenate((np.arange(m).repeat(len(uniform)), at // extra.shape[1]))
+    sig = np.concatenate((np.multiply.outer(overlap, uniform).reshape(-1), extra.take(at)))
+    fails = _fails(kinematics, tab, lim, 1.0 if side == "right" else -1.0, k.take(row),
+                   offset.take(row), sig)
+    failed = np.zeros(m, dtype=bool)
+    failed[row[fails]] = True
+    return ~failed
+
+
+def _fails(
+    kinematics: ScaraKinematics,
+    tab: _Table,
+    lim: MotionLimits,
+    sgn: float,
+    ka: np.ndarray,
+    offset: np.ndarray,
+    sig: np.ndarray,
+) -> np.ndarray:
+    """Per sample, at window time ``sig`` of the blend of corner ``ka`` whose window starts
+    at local time ``offset`` of segment ``ka``: whether the tool is unreachable there or
+    beyond a limit (or the numbers are not)."""
+    n = len(ka)
     kb = ka + 1
-    n_s = len(row)
-    s, sd, sdd, sddd = _state(
-        tab, np.concatenate((ka, kb)), np.concatenate((offset[row] + sig, sig))
-    )
-    ua, ub = u[ka], u[kb]
-
-    def superposed(x: np.ndarray) -> np.ndarray:
-        return ua * x[:n_s, None] + ub * x[n_s:, None]
-
-    p = corners[kb] + ua * (s[:n_s] - tab.length[ka])[:, None] + ub * s[n_s:, None]
-    pd, pdd, pddd = superposed(sd), superposed(sdd), superposed(sddd)
-    sgn = 1.0 if side == "right" else -1.0
-    q, bad = kinematics._ik_many_unchecked(p, sgn)
-    qd, qdd, qddd = kinematics.joint_derivatives(q, pd, pdd, pddd)
-    worst = worst_usage(lim, qd, qdd, qddd, pd, pdd, pddd)
-    worst = np.where(bad, np.inf, worst)
-    out = np.full(len(k), -np.inf)
-    np.maximum.at(out, row, worst)
-    return out <= 1.0
+    s, rates = tab.prof.state(np.concatenate((ka, kb)), np.concatenate((offset + sig, sig)))
+    # p = P_{k+1} + u_k (s_k - L_k) + u_{k+1} s_{k+1}, and its rates (per coordinate and
+    # order, (3, 3, n)) superposed the same way, row by row (no broadcasting)
+    sa, sb = s[:n] - tab.length.take(ka), s[n:]
+    ua, ub = np.take(tab.ut, ka, axis=1), np.take(tab.ut, kb, axis=1)
+    p = np.take(tab.ct, kb, axis=1)
+    pr = np.empty((3, 3, n))
+    for c in range(3):
+        p[c] += ua[c] * sa
+        p[c] += ub[c] * sb
+        for o in range(3):
+            x = np.multiply(ua[c], rates[o, :n], out=pr[c, o])
+            x += ub[c] * rates[o, n:]
+    _, bad, qr = kinematics._ik_rates(p, pr, sgn)
+    assert qr is not None
+    pr *= pr
+    tool = pr[0] + pr[1]
+    tool += pr[2]
+    use = order_usage(lim, qr, np.sqrt(tool, out=tool))
+    bad |= ~(np.maximum(np.maximum(use[0], use[1]), use[2]) <= 1.0)
+    return bad

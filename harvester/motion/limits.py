@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -44,6 +45,16 @@ class MotionLimits:
             cartesian_acceleration=motion.max_cartesian_acceleration,
             cartesian_jerk=motion.max_cartesian_jerk,
         )
+
+    @cached_property
+    def _by_order(self) -> tuple[np.ndarray, np.ndarray]:
+        """The joint limits ``(3 joints, 3 orders, 1)`` and the Cartesian ones ``(3, 1)``
+        (orders: velocity, acceleration, jerk), for :func:`order_usage`."""
+        joint = np.stack((self.joint_velocity, self.joint_acceleration, self.joint_jerk))
+        cart = np.array(
+            [[self.cartesian_velocity], [self.cartesian_acceleration], [self.cartesian_jerk]]
+        )
+        return np.ascontiguousarray(joint.T)[:, :, None], cart
 
     def scaled(self, factor: float) -> MotionLimits:
         """Every limit multiplied by ``factor``."""
@@ -115,3 +126,16 @@ def _usage(
     )
     rj = np.maximum(_worst(qddd, limits.joint_jerk), _norm(pddd) / limits.cartesian_jerk)
     return rv, ra, rj
+
+
+def order_usage(limits: MotionLimits, joint: np.ndarray, tool: np.ndarray) -> np.ndarray:
+    """:func:`usage_rows` transposed, on contiguous rows, bit for bit: per order (velocity,
+    acceleration, jerk) and sample ``(m, N)``, the worst fraction of the limit used by any
+    joint (joint rates ``joint`` ``(3 joints, m, N)``) or by the tool point (the
+    magnitudes ``tool`` ``(m, N)`` of its rates)."""
+    m = joint.shape[1]
+    joint_lim, cart_lim = limits._by_order
+    r = np.abs(joint) / joint_lim[:, :m]
+    worst = np.maximum(r[0], r[1])
+    np.maximum(worst, r[2], out=worst)
+    return np.maximum(worst, tool / cart_lim[:m], out=worst)

@@ -34,21 +34,36 @@ def clean_path(
     w = waypoints
     # a waypoint is kept when it differs from the previous kept one; duplicates of a
     # point are contiguous, so comparing with the previous input point is enough
-    step = np.linalg.norm(np.diff(w, axis=0), axis=1)
-    keep = np.concatenate(([True], step > DUP_EPS))
-    kept_idx = np.flatnonzero(keep)
-    pts = w[kept_idx]
+    keep = np.empty(len(w), dtype=bool)
+    keep[0] = True
+    keep[1:] = _norms(w[1:] - w[:-1]) > DUP_EPS
+    pts = w[keep]
     if len(pts) == 1:
         return pts, np.zeros(len(w), dtype=int), np.zeros(len(w))
-    d = np.diff(pts, axis=0)
-    u = d / np.linalg.norm(d, axis=1, keepdims=True)
-    cross = np.linalg.norm(np.cross(u[:-1], u[1:]), axis=1)
-    straight = (cross < _COLLINEAR_EPS) & (np.sum(u[:-1] * u[1:], axis=1) > 0)
-    is_corner = np.concatenate(([True], ~straight, [True]))
+    d = pts[1:] - pts[:-1]
+    u = d / _norms(d)[:, None]
+    a, b = u[:-1], u[1:]
+    a0, a1, a2, b0, b1, b2 = a[:, 0], a[:, 1], a[:, 2], b[:, 0], b[:, 1], b[:, 2]
+    # |a x b| (np.cross's products and differences) and a . b (np.sum's order)
+    cross = np.sqrt(_sq(a1 * b2 - a2 * b1) + _sq(a2 * b0 - a0 * b2) + _sq(a0 * b1 - a1 * b0))
+    straight = (cross < _COLLINEAR_EPS) & (a0 * b0 + a1 * b1 + a2 * b2 > 0)
+    is_corner = np.ones(len(pts), dtype=bool)
+    is_corner[1:-1] = ~straight
     corners = np.flatnonzero(is_corner)  # indices into pts
     corner_pts = pts[corners]
     n_seg = len(corners) - 1
     j = np.cumsum(keep) - 1  # for every input waypoint: index of its kept point in pts
     seg_of = np.clip(np.searchsorted(corners, j, side="right") - 1, 0, n_seg - 1)
-    along = np.linalg.norm(pts[j] - corner_pts[seg_of], axis=1)
+    along = _norms(pts[j] - corner_pts[seg_of])
     return corner_pts, seg_of, along
+
+
+def _sq(x: np.ndarray) -> np.ndarray:
+    return x * x
+
+
+def _norms(x: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(x, axis=1)`` of ``(N, 3)`` rows, bit for bit, without the
+    reduction."""
+    x0, x1, x2 = x[:, 0], x[:, 1], x[:, 2]
+    return np.sqrt(x0 * x0 + x1 * x1 + x2 * x2)

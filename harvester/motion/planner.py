@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -13,12 +14,13 @@ from harvester.config import MotionConfig
 from harvester.motion.blending import blend
 from harvester.motion.joint_move import JointMove, plan_joint_move
 from harvester.motion.joint_trajectory import JointTrajectory
-from harvester.motion.limits import MotionLimits
+from harvester.motion.limits import MotionLimits, order_usage
 from harvester.motion.path import DUP_EPS, clean_path
 from harvester.motion.profiles import (
+    FlatProfiles,
     OneDof,
     Profiles,
-    ruckig_profile,
+    ruckig_profiles,
     time_at_length,
     time_scaled,
     verify_times,
@@ -76,16 +78,21 @@ class TrajectoryPlanner:
             raise ValueError(f"waypoint {bad} is not finite: {w[bad]}")
         side: Elbow = elbow or self.kinematics.elbow
         kin = self.kinematics
-        try:
-            kin.ik_many(w, side)
-        except UnreachableError as exc:
-            raise UnreachableError(
-                exc.reason, f"waypoint {exc.index}: {exc.detail}", exc.point
-            ) from None
+        # every waypoint reachable: the check of ik_many, which names the first that is not
+        # (and refuses a bad elbow)
+        if side not in ("left", "right") or np.any(
+            kin._ik_rates(w.T, None, 1.0 if side == "right" else -1.0)[1]
+        ):
+            try:
+                kin.ik_many(w, side)
+            except UnreachableError as exc:
+                raise UnreachableError(
+                    exc.reason, f"waypoint {exc.index}: {exc.detail}", exc.point
+                ) from None
         corners, seg_of, along = clean_path(w)
         start_q = kin.ik(corners[0], side)
         n = len(corners) - 1
-        lim = self.limits.scaled(self.limit_margin)
+        lim = self._margin_limits
         if n == 0:
             z = np.zeros
             empty = Profiles(z((0, 8)), z((0, 7)), z((0, 7)), z((0, 7)), z((0, 7)), z(0), z(0))
@@ -106,9 +113,11 @@ class TrajectoryPlanner:
             rest = stop_corners(stops, seg_of, along, n)
             overlaps[rest] = 0.0  # a stop always keeps within every limit
             corner_times[rest] = 0.0
-        starts = np.zeros(n)
-        for k in range(1, n):
-            starts[k] = starts[k - 1] + profiles.duration[k - 1] - overlaps[k - 1]
+        # starts[k] = starts[k - 1] + duration[k - 1] - overlaps[k - 1], in Python floats
+        start = [0.0]
+        for dur, ov in zip(profiles.duration[:-1].tolist(), overlaps.tolist(), strict=True):
+            start.append(start[-1] + dur - ov)
+        starts = np.array(start)
         # passing time of every waypoint
         begin = np.concatenate(([0.0], starts[1:] + corner_times))  # time at corner k
         times = begin[seg_of].copy()
@@ -121,6 +130,11 @@ class TrajectoryPlanner:
         return JointTrajectory(kin, self.limits, side, w, times, corners, starts, profiles, start_q)
 
     # ------------------------------------------------------------------ steps
+    @cached_property
+    def _margin_limits(self) -> MotionLimits:
+        """The limits times ``limit_margin``, the ones the plans keep within."""
+        return self.limits.scaled(self.limit_margin)
+
     def _check_reach(
         self, corners: np.ndarray, u: np.ndarray, lengths: np.ndarray, side: Elbow
     ) -> None:
@@ -131,26 +145,28 @@ class TrajectoryPlanner:
         first = np.concatenate(([0], np.cumsum(counts)[:-1]))
         frac = (np.arange(len(seg)) - first[seg]) / (counts[seg] - 1)
         s = frac * lengths[seg]
-        pts = corners[seg] + s[:, None] * u[seg]
-        q, bad = kin._ik_many_unchecked(pts, sgn)
+        pts = np.take(corners.T, seg, axis=1)  # coordinate rows (3, N)
+        pts += s * np.take(u.T, seg, axis=1)
+        q, bad, _ = kin._ik_rates(pts, None, sgn)
         jump = np.zeros(len(seg), dtype=bool)
-        jump[1:] = (np.abs(np.diff(q[:, 0])) > math.pi) & (seg[1:] == seg[:-1])
+        jump[1:] = (np.abs(np.diff(q[0])) > math.pi) & (seg[1:] == seg[:-1])
         if not (np.any(bad) or np.any(jump)):
             return
         i = int(np.argmax(bad | jump))
         k = int(seg[i])
+        pt = pts[:, i]
         where = f"segment {k} from {corners[k].round(4)} to {corners[k + 1].round(4)}"
         if bad[i]:
             try:
-                kin.ik(pts[i], side)
+                kin.ik(pt, side)
             except UnreachableError as exc:
                 raise UnreachableError(
-                    exc.reason, f"{where} leaves the workspace {s[i]:.4f} m along: {exc}", pts[i]
+                    exc.reason, f"{where} leaves the workspace {s[i]:.4f} m along: {exc}", pt
                 ) from None
         raise UnreachableError(
             "joint_limit",
-            f"{where} would swing joint 1 through its limit near {pts[i].round(4)}",
-            pts[i],
+            f"{where} would swing joint 1 through its limit near {pt.round(4)}",
+            pt,
         )
 
     def _plan_segments(
@@ -164,15 +180,16 @@ class TrajectoryPlanner:
         kin = self.kinematics
         sgn = 1.0 if side == "right" else -1.0
         n = len(lengths)
+        ct, ut = np.ascontiguousarray(corners.T), np.ascontiguousarray(u.T)
         # initial (optimistic) 1-D limits from the first-order joint rates along each line
         frac = np.linspace(0.0, 1.0, _SHAPE_SAMPLES)
-        pts = corners[:-1, None, :] + frac[None, :, None] * (lengths[:, None, None] * u[:, None])
-        pts = pts.reshape(-1, 3)
-        q, _ = kin._ik_many_unchecked(pts, sgn, check_limits=False)
-        uu = np.repeat(u, _SHAPE_SAMPLES, axis=0)
-        zero = np.zeros_like(uu)
-        dq_ds, _, _ = kin.joint_derivatives(q, uu, zero, zero)
-        q1max = np.max(np.abs(dq_ds).reshape(n, _SHAPE_SAMPLES, 3), axis=1)  # (n, 3)
+        pts = ct[:, :-1, None] + frac[None, None, :] * (lengths[None, :, None] * ut[:, :, None])
+        _, _, dq_ds = kin._ik_rates(
+            pts.reshape(3, -1), np.repeat(ut, _SHAPE_SAMPLES, axis=1)[:, None], sgn,
+            check_limits=False,
+        )
+        assert dq_ds is not None
+        q1max = np.abs(dq_ds[:, 0]).reshape(3, n, _SHAPE_SAMPLES).max(axis=2).T  # (n, 3)
         with np.errstate(divide="ignore"):
             vmax = np.minimum(lim.cartesian_velocity, np.min(lim.joint_velocity / q1max, axis=1))
             amax = np.minimum(
@@ -182,67 +199,63 @@ class TrajectoryPlanner:
         vaj = np.stack((vmax, amax, jmax), axis=1)
 
         one = OneDof()
-        rows = [ruckig_profile(one, lengths[k], *vaj[k]) for k in range(n)]
+        rows = ruckig_profiles(one, lengths, vaj)  # bounds, p0, v0, a0, jerk
         # pass 1: shrink each exceeded limit by its excess and re-plan
-        ratios = self._segment_usage(rows, np.arange(n), corners, u, side, lim)
+        ratios = self._segment_usage(rows, np.arange(n), ct, ut, lengths, sgn, lim)
         over = np.flatnonzero(np.max(ratios, axis=1) > 1.0)
-        vaj[over] /= np.maximum(ratios[over] * 1.002, 1.0)
-        for k in over:
-            rows[k] = ruckig_profile(one, lengths[k], *vaj[k])
-        # pass 2: what still exceeds is slowed by an exact uniform time scaling
         if len(over):
-            ratios = self._segment_usage(rows, over, corners, u, side, lim)
+            vaj[over] /= np.maximum(ratios[over] * 1.002, 1.0)
+            for whole, part in zip(rows, ruckig_profiles(one, lengths[over], vaj[over]),
+                                   strict=True):
+                whole[over] = part
+            # pass 2: what still exceeds is slowed by an exact uniform time scaling
+            ratios = self._segment_usage(
+                tuple(x[over] for x in rows), over, ct, ut, lengths, sgn, lim
+            )
             still = np.max(ratios, axis=1) > 1.0
-            for k, r in zip(over[still], ratios[still], strict=True):
-                rows[k] = time_scaled(rows[k], max(r[0], math.sqrt(r[1]), math.cbrt(r[2])))
-        bounds, p0, v0, a0, jerk = (np.stack([r[i] for r in rows]) for i in range(5))
+            bounds, p0, v0, a0, jerk = rows
+            for k, r in zip(over[still], ratios[still].tolist(), strict=True):
+                scaled = time_scaled(
+                    (bounds[k], p0[k], v0[k], a0[k], jerk[k]),
+                    max(r[0], math.sqrt(r[1]), math.cbrt(r[2])),
+                )
+                for whole, part in zip(rows, scaled, strict=True):
+                    whole[k] = part
+        bounds, p0, v0, a0, jerk = rows
         return Profiles(bounds, p0, v0, a0, jerk, lengths.copy(), bounds[:, -1].copy())
 
     def _segment_usage(
         self,
-        rows: list[tuple[np.ndarray, ...]],
+        rows: tuple[np.ndarray, ...],
         pending: np.ndarray,
-        corners: np.ndarray,
-        u: np.ndarray,
-        side: Elbow,
+        ct: np.ndarray,
+        ut: np.ndarray,
+        lengths: np.ndarray,
+        sgn: float,
         lim: MotionLimits,
     ) -> np.ndarray:
         """Worst usage ``(len(pending), 3)`` of the velocity, acceleration and jerk limits of
-        each pending segment's own (rest-to-rest) motion."""
-        sub = [rows[k] for k in pending]
-        bounds, p0, v0, a0, jerk = (np.stack([r[i] for r in sub]) for i in range(5))
-        lengths = np.linalg.norm(corners[pending + 1] - corners[pending], axis=1)
-        prof = Profiles(bounds, p0, v0, a0, jerk, lengths, bounds[:, -1])
+        each pending segment's own (rest-to-rest) motion (``rows``: its profiles' bounds,
+        p0, v0, a0 and jerk; ``ct``, ``ut``: the corners and directions as coordinate
+        rows)."""
+        bounds, p0, v0, a0, jerk = rows
+        prof = FlatProfiles.of(Profiles(bounds, p0, v0, a0, jerk, lengths[pending], bounds[:, -1]))
         taus = verify_times(bounds)  # (m, S)
         m, n_s = taus.shape
-        rix = np.repeat(np.arange(m), n_s)
-        s, sd, sdd, sddd = prof.evaluate(rix, taus.reshape(-1))
-        uk = u[pending][rix]
-        p = corners[pending][rix] + uk * s[:, None]
-        sgn = 1.0 if side == "right" else -1.0
-        q, _ = self.kinematics._ik_many_unchecked(p, sgn, check_limits=False)
-        pd, pdd, pddd = uk * sd[:, None], uk * sdd[:, None], uk * sddd[:, None]
-        qd, qdd, qddd = self.kinematics.joint_derivatives(q, pd, pdd, pddd)
+        s, rates = prof.state(np.arange(m).repeat(n_s), taus.reshape(-1))
+        k = pending.repeat(n_s)
+        uk = np.take(ut, k, axis=1)
+        p = np.take(ct, k, axis=1)
+        pr = np.empty((3, 3, len(k)))  # per coordinate and order, row by row
+        for c in range(3):
+            p[c] += uk[c] * s
+            for o in range(3):
+                np.multiply(uk[c], rates[o], out=pr[c, o])
+        _, _, qr = self.kinematics._ik_rates(p, pr, sgn, check_limits=False)
+        assert qr is not None
         # on a straight line the Cartesian rates are the 1-D ones
-        shape = (m, n_s)
-        rv = np.maximum(
-            np.max(np.abs(qd) / lim.joint_velocity, axis=1), np.abs(sd) / lim.cartesian_velocity
-        )
-        ra = np.maximum(
-            np.max(np.abs(qdd) / lim.joint_acceleration, axis=1),
-            np.abs(sdd) / lim.cartesian_acceleration,
-        )
-        rj = np.maximum(
-            np.max(np.abs(qddd) / lim.joint_jerk, axis=1), np.abs(sddd) / lim.cartesian_jerk
-        )
-        return np.stack(
-            (
-                rv.reshape(shape).max(axis=1),
-                ra.reshape(shape).max(axis=1),
-                rj.reshape(shape).max(axis=1),
-            ),
-            axis=1,
-        )
+        use = order_usage(lim, qr, np.abs(rates))  # (3, m n_s)
+        return use.reshape(3, m, n_s).max(axis=2).T
 
 
 def stop_corners(

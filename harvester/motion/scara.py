@@ -344,6 +344,153 @@ class ScaraKinematics:
             bad |= ~self.within_limits_many(q)
         return q, bad
 
+    def _ik_rates(
+        self,
+        points: np.ndarray,
+        rates: np.ndarray | None,
+        side: float,
+        check_limits: bool = True,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """:meth:`_ik_many_unchecked` and :meth:`joint_derivatives` in one pass, for the
+        planner's hot loops: the same formulas in the same floating-point order, so the
+        same numbers bit for bit, on contiguous rows (no stacking, no column views) and
+        with the shared work done once.
+
+        ``points`` ``(3, N)`` are the tool points' ``x, y, z`` rows; ``rates``
+        ``(3, m, N)`` (``m <= 3`` orders: velocity, then acceleration, then jerk) their
+        Cartesian rates per coordinate, or ``None``. Returns the joint positions
+        ``(3, N)``, the unreachable mask ``(N,)`` and the joint rates ``(3, m, N)`` per
+        joint (``None`` without ``rates``)."""
+        # the operations write into buffers (positional out, in place) where they can:
+        # fewer allocations; the operands and their order are those of the plain formulas
+        # (a + b is b + a and a * b is b * a exactly)
+        mul, add, sub, div = np.multiply, np.add, np.subtract, np.divide
+        l1, l2 = self.l1, self.l2
+        x, y, z = points
+        n = len(x)
+        # c2 = (x^2 + y^2 - l1^2 - l2^2) / (2 l1 l2)
+        c2 = x * x
+        tmp = y * y
+        c2 += tmp
+        sub(c2, l1**2, c2)
+        sub(c2, l2**2, c2)
+        div(c2, 2.0 * l1 * l2, c2)
+        np.abs(c2, tmp)
+        if tmp.max(initial=0.0) <= 1.0:  # nothing to clip (NaN takes the other branch)
+            bad = np.zeros(n, dtype=bool)
+        else:
+            bad = ~(tmp <= 1.0 + _COS_EPS)  # also NaN
+            # = np.clip(np.nan_to_num(c2), -1, 1): the bounds are not zero, so no signed
+            # zero differs; NaN (only where bad) becomes 0 as nan_to_num makes it
+            c2 = np.minimum(np.maximum(c2, -1.0), 1.0)
+            c2[np.isnan(c2)] = 0.0
+        # s2 = side sqrt(max(0, 1 - c2^2)): with |c2| <= 1, 1 - c2^2 is never below +0
+        s2 = mul(c2, c2, tmp)
+        sub(1.0, s2, s2)
+        np.sqrt(s2, s2)
+        if side != 1.0:
+            mul(s2, side, s2)
+        q = np.empty((3, n))
+        q1, q2, q3 = q
+        np.arctan2(s2, c2, q2)
+        # q1 = atan2(y, x) - atan2(l2 s2, l1 + l2 c2)
+        den = mul(c2, l2, c2)
+        add(den, l1, den)
+        num = mul(s2, l2)
+        np.arctan2(y, x, q1)
+        sub(q1, np.arctan2(num, den, num), q1)
+        # q1 < lo gets + 2 pi, then q1 > hi - 2 pi (the bounds checked first; NaN fails them)
+        lo, hi = self.joint_min[0], self.joint_max[0]
+        if not q1.min(initial=np.inf) >= lo:
+            q1[q1 < lo] += _TWO_PI
+        if not q1.max(initial=-np.inf) <= hi:
+            q1[q1 > hi] -= _TWO_PI
+        sub(z, self.tool_z_offset, q3)
+        if check_limits:
+            jmin, jmax = self.joint_min, self.joint_max
+            ok = np.abs(np.sin(q2, num), num) >= self.singularity_margin
+            # the joint limits elementwise only where some joint is beyond one (NaN too)
+            if not (
+                (q.min(axis=1, initial=np.inf) >= jmin).all()
+                and (q.max(axis=1, initial=-np.inf) <= jmax).all()
+            ):
+                ok &= (q1 >= jmin[0]) & (q1 <= jmax[0])
+                ok &= (q2 >= jmin[1]) & (q2 <= jmax[1])
+                ok &= (q3 >= jmin[2]) & (q3 <= jmax[2])
+            bad |= ~ok
+        if rates is None:
+            return q, bad, None
+        a12 = add(q1, q2, num)
+        c1, s1, c12 = np.cos(q1), np.sin(q1), np.cos(a12)
+        s12 = np.sin(a12, a12)
+        # M = [[m00, m01], [m10, m11]] = [[-l1 s1, -l2 s12], [l1 c1, l2 c12]], n10 = -m10
+        m00, m01, m10, m11, n10 = (
+            mul(s1, -l1), mul(s12, -l2), mul(c1, l1), mul(c12, l2), mul(c1, -l1)
+        )
+        det = m00 * m11
+        det -= mul(m01, m10, tmp)  # = l1 l2 sin(q2)
+        m = rates.shape[1]
+        out = np.empty(rates.shape)
+        w1s, w12s = out[0], out[1]
+
+        def solve(bx: np.ndarray, by: np.ndarray, o: int) -> tuple[np.ndarray, np.ndarray]:
+            # joint_derivatives' (m11 bx - m01 by) / det and (-m10 bx + m00 by) / det;
+            # w1 into joint row 0, w12 - w1 into row 1
+            w1 = mul(m11, bx, w1s[o])
+            w1 -= mul(m01, by, tmp)
+            w1 /= det
+            w12 = n10 * bx
+            w12 += mul(m00, by, tmp)
+            w12 /= det
+            sub(w12, w1, w12s[o])
+            return w1, w12
+
+        def plus(acc: np.ndarray, a: np.ndarray, b: np.ndarray) -> None:
+            acc += mul(a, b, tmp)
+
+        def minus(acc: np.ndarray, a: np.ndarray, b: np.ndarray) -> None:
+            acc -= mul(a, b, tmp)
+
+        rx, ry = rates[0], rates[1]
+        w1, w12 = solve(rx[0], ry[0], 0)
+        if m > 1:
+            # a = M dw - l1 w1^2 e1 - l2 w12^2 e12: b = a + t1 e1 + t12 e12
+            t1 = mul(w1, l1)
+            t1 *= w1
+            t12 = mul(w12, l2)
+            t12 *= w12
+            bx = t1 * c1
+            bx += rx[1]
+            plus(bx, t12, c12)
+            by = t1 * s1
+            by += ry[1]
+            plus(by, t12, s12)
+            dw1, dw12 = solve(bx, by, 1)
+            if m > 2:
+                # j = M d2w - 3 l w dw e - l w^3 n per link, n = (-sin, cos)
+                k1a = mul(w1, 3.0 * l1, t1)
+                k1a *= dw1
+                k12a = mul(w12, 3.0 * l2, t12)
+                k12a *= dw12
+                k1b = w1**3
+                k1b *= l1
+                k12b = w12**3
+                k12b *= l2
+                # x + k (-s) is x - k s exactly
+                mul(k1a, c1, bx)
+                bx += rx[2]
+                plus(bx, k12a, c12)
+                minus(bx, k1b, s1)
+                minus(bx, k12b, s12)
+                mul(k1a, s1, by)
+                by += ry[2]
+                plus(by, k12a, s12)
+                plus(by, k1b, c1)
+                plus(by, k12b, c12)
+                solve(bx, by, 2)
+        out[2] = rates[2]
+        return q, bad, out
+
     # ---------------------------------------------------------------- derivatives
     def joint_derivatives(
         self,
