@@ -15,13 +15,12 @@ JointTrajectory` for the executor (``kinematics``, ``start_position``, ``duratio
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 import ruckig
 
-from harvester.motion.joint_trajectory import TrajectorySample
+from harvester.motion.joint_trajectory import TrajectorySample, rate_times
 from harvester.motion.limits import MotionLimits
 from harvester.motion.scara import ScaraKinematics
 
@@ -66,13 +65,7 @@ class JointMove:
 
     def sample_at_rate(self, rate_hz: float) -> TrajectorySample:
         """Samples at ``0, 1/rate, 2/rate, ...`` and the end time."""
-        if not (math.isfinite(rate_hz) and rate_hz > 0):
-            raise ValueError(f"rate_hz must be a positive number, got {rate_hz}")
-        n = math.floor(self.duration * rate_hz + 1e-9)
-        t = np.arange(n + 1) / rate_hz
-        if t[-1] < self.duration - 1e-12:
-            t = np.append(t, self.duration)
-        return self.sample(t)
+        return self.sample(rate_times(self.duration, rate_hz))
 
 
 def _tool_derivatives(

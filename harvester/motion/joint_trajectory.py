@@ -14,6 +14,18 @@ from harvester.motion.profiles import Profiles
 from harvester.motion.scara import Elbow, ScaraKinematics
 
 
+def rate_times(duration: float, rate_hz: float) -> np.ndarray:
+    """The sample times ``0, 1/rate, 2/rate, ...`` of a trajectory of ``duration`` seconds,
+    and its end time."""
+    if not (math.isfinite(rate_hz) and rate_hz > 0):
+        raise ValueError(f"rate_hz must be a positive number, got {rate_hz}")
+    n = math.floor(duration * rate_hz + 1e-9)
+    t = np.arange(n + 1) / rate_hz
+    if t[-1] < duration - 1e-12:
+        t = np.append(t, duration)
+    return t
+
+
 @dataclass(frozen=True, eq=False)
 class TrajectorySample:
     """A trajectory sampled at ``time`` ``(N,)``: joint position, velocity, acceleration and
@@ -146,13 +158,7 @@ class JointTrajectory:
 
     def sample_at_rate(self, rate_hz: float) -> TrajectorySample:
         """Samples at ``0, 1/rate, 2/rate, ...`` and the end time."""
-        if not (math.isfinite(rate_hz) and rate_hz > 0):
-            raise ValueError(f"rate_hz must be a positive number, got {rate_hz}")
-        n = math.floor(self.duration * rate_hz + 1e-9)
-        t = np.arange(n + 1) / rate_hz
-        if t[-1] < self.duration - 1e-12:
-            t = np.append(t, self.duration)
-        return self.sample(t)
+        return self.sample(rate_times(self.duration, rate_hz))
 
     def _joint_positions(self, points: np.ndarray) -> np.ndarray:
         side = 1.0 if self.elbow == "right" else -1.0
