@@ -11,7 +11,8 @@ from states.retreat import deliver
 
 
 def run(ctx: Context) -> str:
-    if ctx.devices.gripper.read().stored > 0:
-        ctx.log.info("unload", stored=ctx.devices.gripper.read().stored)
+    stored = ctx.devices.gripper.read().stored
+    if stored > 0:
+        ctx.log.info("unload", stored=stored)
         deliver(ctx, in_cup=False)
     return "unloaded"
