@@ -186,3 +186,70 @@ def test_config_rejects_bad_joint_ranges() -> None:
         config_from_mapping({"arm": {"joint_min": [-2.7, -3.5, 0.0]}})
     with pytest.raises(ValueError, match="link lengths"):
         ScaraKinematics(0.0, 0.2, np.zeros(3) - 1, np.ones(3))
+
+
+def assert_same_bits(got: np.ndarray, want: np.ndarray) -> None:
+    """Equal arrays, signed zeros included (NaN equal to NaN, whatever its sign bit)."""
+    np.testing.assert_array_equal(got, want)
+    nan = np.isnan(want)
+    np.testing.assert_array_equal(np.signbit(got) | nan, np.signbit(want) | nan)
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    st.integers(0, 2**31 - 1),
+    st.integers(1, 60),
+    st.sampled_from([1.0, -1.0]),
+    st.booleans(),
+    st.integers(1, 3),
+)
+def test_ik_rates_is_the_plain_formula_bit_for_bit(
+    seed: int, n: int, side: float, check_limits: bool, orders: int
+) -> None:
+    """``_ik_rates`` (the planner's merged inverse kinematics and joint rates, on rows)
+    gives exactly what ``_ik_many_unchecked`` and ``joint_derivatives`` give: the same
+    joint positions, unreachable mask and joint velocity, acceleration and jerk, bit for
+    bit, anywhere (inside and outside the workspace, at the singularity, beyond the joint
+    limits) and for any rates (from tiny to huge)."""
+    rng = np.random.default_rng(seed)
+    p = np.stack(
+        (rng.uniform(-0.6, 0.6, n), rng.uniform(-0.6, 0.6, n), rng.uniform(-0.1, 0.55, n)),
+        axis=1,
+    )
+    # exactly on the annulus edges, at the origin, on the axes
+    special = np.array([[KIN.r_max, 0.0, 0.2], [0.0, KIN.r_min, 0.2], [0.0, 0.0, 0.2],
+                        [-0.3, 0.0, 0.1], [0.0, -0.3, 0.1]])
+    p[: min(n, len(special))] = special[: min(n, len(special))]
+    rates = rng.normal(size=(3, n, 3)) * 10.0 ** rng.uniform(-3, 3, size=(3, n, 1))
+    with np.errstate(all="ignore"):
+        q_want, bad_want = KIN._ik_many_unchecked(p, side, check_limits)
+        want = KIN.joint_derivatives(q_want, *rates)
+        # rows: points (3, N), rates (3 coordinates, orders, N) -> joints (3, orders, N)
+        q, bad, got = KIN._ik_rates(
+            np.ascontiguousarray(p.T), np.ascontiguousarray(rates[:orders].transpose(2, 0, 1)),
+            side, check_limits,
+        )
+    assert_same_bits(q, q_want.T)
+    np.testing.assert_array_equal(bad, bad_want)
+    assert got is not None and got.shape == (3, orders, n)
+    for o in range(orders):
+        assert_same_bits(got[:, o], want[o].T)
+    # without rates: the positions and the mask alone
+    q_only, bad_only, none = KIN._ik_rates(np.ascontiguousarray(p.T), None, side, check_limits)
+    assert none is None
+    assert_same_bits(q_only, q_want.T)
+    np.testing.assert_array_equal(bad_only, bad_want)
+
+
+def test_ik_rates_marks_what_ik_many_refuses() -> None:
+    """Not-finite points and the empty set go through ``_ik_rates`` as through
+    ``_ik_many_unchecked``."""
+    p = np.array([[np.nan, 0.3, 0.2], [np.inf, 0.1, 0.1], [0.05, 0.4, 0.3], [0.05, 0.4, 0.9]])
+    with np.errstate(all="ignore"):
+        q_want, bad_want = KIN._ik_many_unchecked(p, 1.0)
+        q, bad, _ = KIN._ik_rates(np.ascontiguousarray(p.T), None, 1.0)
+    np.testing.assert_array_equal(bad, bad_want)
+    assert bad.tolist() == [True, True, False, True]
+    np.testing.assert_array_equal(q, q_want.T)
+    q, bad, rates = KIN._ik_rates(np.zeros((3, 0)), np.zeros((3, 3, 0)), 1.0)
+    assert q.shape == (3, 0) and bad.shape == (0,) and rates is not None

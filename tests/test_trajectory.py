@@ -318,3 +318,218 @@ def test_a_blended_path_comes_to_rest_only_at_the_stops_it_is_given(pick) -> Non
     assert same.duration == pytest.approx(planner.plan(mid).duration, abs=1e-12)
     with pytest.raises(ValueError, match="outside"):
         planner.plan(w, stops=[len(w)])
+
+
+# --------------------------------------------------------------------------------------
+# The fast routines of the planner and the blend search are the plain formulas, bit for bit
+# (so the plans are the same as the plain formulas make them)
+# --------------------------------------------------------------------------------------
+
+BLENDED = TrajectoryPlanner.from_config(MotionConfig(blend_tolerance=0.001), KIN)
+
+
+def same_bits(got: np.ndarray, want: np.ndarray) -> bool:
+    """Equal values and sign bits (NaN equal to NaN)."""
+    got, want = np.asarray(got), np.asarray(want)
+    nan = np.isnan(want)
+    return bool(
+        np.array_equal(got, want, equal_nan=True)
+        and np.array_equal(np.signbit(got) | nan, np.signbit(want) | nan)
+    )
+
+
+@pytest.fixture(scope="module")
+def blended_pick() -> JointTrajectory:
+    return BLENDED.plan(pick_path())
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_flat_profiles_evaluate_as_profiles_do(seed: int) -> None:
+    """``FlatProfiles.position`` and ``state`` are ``Profiles.evaluate``: at random times,
+    before the start, after the end and exactly at (and beside) every phase switch."""
+    from harvester.motion.profiles import FlatProfiles
+
+    prof = PLANNER.plan(pick_path()).profiles
+    n = len(prof.duration)
+    rng = np.random.default_rng(seed)
+    m = 400
+    rows = rng.integers(0, n, m)
+    tau = rng.uniform(-0.1, 1.1, m) * prof.duration[rows]
+    exact = prof.bounds[rows, rng.integers(0, 8, m)]  # switch times, 0 and the duration
+    tau[: m // 2] = exact[: m // 2] + rng.choice([-1e-9, 0.0, 1e-9], m // 2)
+    flat = FlatProfiles.of(prof)
+    s, sd, sdd, sddd = prof.evaluate(rows, tau)
+    assert same_bits(flat.position(rows, tau), s)
+    got_s, rates = flat.state(rows, tau)
+    assert same_bits(got_s, s)
+    for got, want in zip(rates, (sd, sdd, sddd), strict=True):
+        assert same_bits(got, want)
+
+
+def test_batched_ruckig_profiles_are_the_single_ones() -> None:
+    """``ruckig_profiles`` (one conversion, one call per distinct row) is
+    ``ruckig_profile`` row by row, repeated rows included."""
+    from harvester.motion.profiles import OneDof, ruckig_profile, ruckig_profiles
+
+    rng = np.random.default_rng(3)
+    lengths = rng.uniform(0.001, 0.2, 40)
+    vaj = np.stack((rng.uniform(0.05, 0.5, 40), rng.uniform(0.5, 5, 40),
+                    rng.uniform(5, 50, 40)), axis=1)
+    lengths[20:30], vaj[20:30] = lengths[:10], vaj[:10]
+    one = OneDof()
+    batch = ruckig_profiles(one, lengths, vaj)
+    for i in range(len(lengths)):
+        for got, want in zip(batch, ruckig_profile(one, lengths[i], *vaj[i]), strict=True):
+            assert same_bits(got[i], want)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 30))
+def test_time_at_length_in_python_floats_is_the_array_iteration(seed: int, n: int) -> None:
+    """The Newton iteration of ``time_at_length`` in Python floats (few targets) gives the
+    array iteration's times bit for bit, phase boundaries and segment ends included."""
+    from harvester.motion import profiles as pf
+
+    prof = PLANNER.plan(pick_path()).profiles
+    rng = np.random.default_rng(seed)
+    k = rng.integers(0, len(prof.duration), n)
+    target = rng.uniform(0.0, 1.0, n) * prof.length[k]
+    at_switch = rng.random(n) < 0.3
+    target[at_switch] = prof.p0[k[at_switch], rng.integers(1, 7, int(at_switch.sum()))]
+    starts = prof.p0[k]
+    ph = np.clip(np.sum(target[:, None] >= starts[:, 1:], axis=1), 0, 6)
+    width = prof.bounds[k, ph + 1] - prof.bounds[k, ph]
+    args = (starts[np.arange(n), ph], prof.v0[k, ph], prof.a0[k, ph], prof.jerk[k, ph],
+            target, width)
+    assert same_bits(pf._newton_scalar(*args), pf._newton_arrays(*args))
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 40), st.integers(1, 3))
+def test_order_usage_is_usage_rows(seed: int, n: int, orders: int) -> None:
+    """``order_usage`` (rows per joint and order) is ``usage_rows`` transposed, bit for bit."""
+    from harvester.motion.limits import order_usage, usage_rows
+
+    lim = MotionLimits.from_config(MotionConfig())
+    rng = np.random.default_rng(seed)
+    arrays = [rng.normal(scale=10.0 ** rng.uniform(-3, 3), size=(n, 3)) for _ in range(6)]
+    want = usage_rows(lim, *arrays)  # (n, 3): velocity, acceleration, jerk
+    joint = np.stack(arrays[:3], axis=1).transpose(2, 1, 0)  # (3 joints, 3 orders, n)
+    tool = np.linalg.norm(np.stack(arrays[3:]), axis=-1)  # (3 orders, n)
+    got = order_usage(lim, np.ascontiguousarray(joint[:, :orders]), tool[:orders])
+    assert same_bits(got, want[:, :orders].T)
+
+
+def plain_clean_path(w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``clean_path`` as first written (np.linalg.norm and np.cross)."""
+    from harvester.motion.path import _COLLINEAR_EPS, DUP_EPS
+
+    step = np.linalg.norm(np.diff(w, axis=0), axis=1)
+    keep = np.concatenate(([True], step > DUP_EPS))
+    pts = w[np.flatnonzero(keep)]
+    if len(pts) == 1:
+        return pts, np.zeros(len(w), dtype=int), np.zeros(len(w))
+    d = np.diff(pts, axis=0)
+    u = d / np.linalg.norm(d, axis=1, keepdims=True)
+    cross = np.linalg.norm(np.cross(u[:-1], u[1:]), axis=1)
+    straight = (cross < _COLLINEAR_EPS) & (np.sum(u[:-1] * u[1:], axis=1) > 0)
+    corners = np.flatnonzero(np.concatenate(([True], ~straight, [True])))
+    j = np.cumsum(keep) - 1
+    seg_of = np.clip(np.searchsorted(corners, j, side="right") - 1, 0, len(corners) - 2)
+    return pts[corners], seg_of, np.linalg.norm(pts[j] - pts[corners][seg_of], axis=1)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 30))
+def test_clean_path_is_the_plain_formula(seed: int, n: int) -> None:
+    from harvester.motion.path import clean_path
+
+    rng = np.random.default_rng(seed)
+    w = rng.uniform(-0.2, 0.2, (n, 3))
+    # duplicates and collinear runs
+    if n > 3:
+        w[1] = w[0]
+        w[3] = w[2] + 0.5 * (w[2] - w[1])
+    if n > 6:
+        w[6] = w[5]
+    for got, want in zip(clean_path(w), plain_clean_path(w), strict=True):
+        assert same_bits(got, want)
+    for got, want in zip(clean_path(pick_path()), plain_clean_path(pick_path()), strict=True):
+        assert same_bits(got, want)
+
+
+def plain_within_limits(traj: JointTrajectory, lim: MotionLimits, k: np.ndarray,
+                        overlap: np.ndarray) -> np.ndarray:
+    """The blend limit check as first written: ``Profiles.evaluate``,
+    ``_ik_many_unchecked``, ``joint_derivatives`` and ``worst_usage`` on ``(N, 3)``
+    columns, one sample set per blend."""
+    from harvester.motion.limits import worst_usage
+
+    prof, c = traj.profiles, traj.corners
+    u = np.diff(c, axis=0) / np.linalg.norm(np.diff(c, axis=0), axis=1, keepdims=True)
+    out = np.zeros(len(k), dtype=bool)
+    for i, (kk, ov) in enumerate(zip(k.tolist(), overlap.tolist(), strict=True)):
+        offset = prof.duration[kk] - ov
+        switches = np.concatenate((prof.bounds[kk] - offset, prof.bounds[kk + 1]))
+        extra = np.concatenate((switches - 1e-9, switches + 1e-9))
+        sig = np.concatenate((ov * np.linspace(0.0, 1.0, 16), extra[(extra > 0) & (extra < ov)]))
+        sa = prof.evaluate(np.full(len(sig), kk), offset + sig)
+        sb = prof.evaluate(np.full(len(sig), kk + 1), sig)
+        p = c[kk + 1] + u[kk] * (sa[0] - prof.length[kk])[:, None] + u[kk + 1] * sb[0][:, None]
+        rates = [u[kk] * a[:, None] + u[kk + 1] * b[:, None]
+                 for a, b in zip(sa[1:], sb[1:], strict=True)]
+        q, bad = KIN._ik_many_unchecked(p, 1.0 if traj.elbow == "right" else -1.0)
+        worst = worst_usage(lim, *KIN.joint_derivatives(q, *rates), *rates)
+        out[i] = not np.any(bad) and bool(np.max(worst) <= 1.0)
+    return out
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_blend_limit_check_is_the_plain_formula(blended_pick, seed: int) -> None:
+    """The blend search's limit check (flattened profiles, merged kinematics, rows) says
+    what the plain formulas say for every corner of the pick path and any overlap, from
+    tiny to half the shorter segment (where it passes and where it does not)."""
+    from harvester.motion import blending
+
+    traj = blended_pick
+    prof, c = traj.profiles, traj.corners
+    u = np.diff(c, axis=0) / np.linalg.norm(np.diff(c, axis=0), axis=1, keepdims=True)
+    rng = np.random.default_rng(seed)
+    k = np.arange(len(prof.duration) - 1).repeat(2)
+    hi = 0.5 * np.minimum(prof.duration[k], prof.duration[k + 1])
+    overlap = hi * 10.0 ** rng.uniform(-2.5, 0.0, len(k))
+    lim = BLENDED._margin_limits
+    tab = blending._table(prof, c, u)
+    got = blending._within_limits(KIN, tab, traj.elbow, lim, k, overlap)
+    want = plain_within_limits(traj, lim, k, overlap)
+    np.testing.assert_array_equal(got, want)
+    assert want.any() and not want.all()
+
+
+def test_blend_geometry_is_the_plain_formula(blended_pick) -> None:
+    """The geometric check and the closest approach of the blend search: distances from
+    the flattened profiles, as ``Profiles.evaluate``'s positions give them."""
+    from harvester.motion import blending
+
+    traj = blended_pick
+    prof, c = traj.profiles, traj.corners
+    u = np.diff(c, axis=0) / np.linalg.norm(np.diff(c, axis=0), axis=1, keepdims=True)
+    tab = blending._table(prof, c, u)
+    k = np.arange(len(prof.duration) - 1)
+    overlap = 0.3 * np.minimum(prof.duration[k], prof.duration[k + 1])
+    ok, to_corner = blending._geometry(tab, 0.001, k, overlap, 16)
+    sig = overlap[:, None] * np.linspace(0.0, 1.0, 16)[None, :]
+    kk = np.repeat(k, 16)
+    ra = prof.length[kk] - prof.evaluate(kk, np.repeat(prof.duration[k] - overlap, 16)
+                                         + sig.ravel())[0]
+    rb = prof.evaluate(kk + 1, sig.ravel())[0]
+    cos = np.repeat(tab.cos, 16)
+    want = np.sqrt(np.maximum(ra * ra + rb * rb - 2.0 * ra * rb * cos, 0.0)).reshape(-1, 16)
+    assert same_bits(to_corner, want)
+    sin = np.repeat(tab.sin, 16)
+    d_a = np.where(ra - rb * cos >= 0.0, rb * sin, want.ravel())
+    d_b = np.where(rb - ra * cos >= 0.0, ra * sin, want.ravel())
+    dev = np.minimum(d_a, d_b).reshape(-1, 16)
+    np.testing.assert_array_equal(ok, (want.min(axis=1) <= 0.001) & (dev.max(axis=1) <= 0.001))

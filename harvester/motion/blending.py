@@ -44,15 +44,14 @@ _FRACTIONS = {m: np.linspace(0.0, 1.0, m) for m in (_BLEND_SAMPLES // 2, _BLEND_
 @dataclass(frozen=True, eq=False)
 class _Table:
     """What the search needs of the segments, laid out once per call of :func:`blend`: the
-    flattened profiles, the phase starts ``bounds`` ``(n, 8)`` (and per corner those of
-    both its segments, ``pairs`` ``(n - 1, 16)``), durations and lengths, the corner points
-    ``ct`` ``(3, n + 1)`` and directions ``ut`` ``(3, n)`` as coordinate rows, and per
-    corner ``cos`` and ``sin`` of its turn."""
+    flattened profiles, durations and lengths, per corner the phase starts of both its
+    segments ``pairs`` ``(n - 1, 16)``, the corner points ``ct`` ``(3, n + 1)`` and
+    directions ``ut`` ``(3, n)`` as coordinate rows, and per corner ``cos`` and ``sin`` of
+    its turn."""
 
     prof: FlatProfiles
     duration: np.ndarray
     length: np.ndarray
-    bounds: np.ndarray
     pairs: np.ndarray
     ct: np.ndarray
     ut: np.ndarray
@@ -66,7 +65,6 @@ def _table(profiles: Profiles, corners: np.ndarray, u: np.ndarray) -> _Table:
         prof=FlatProfiles.of(profiles),
         duration=profiles.duration,
         length=profiles.length,
-        bounds=profiles.bounds,
         pairs=np.concatenate((profiles.bounds[:-1], profiles.bounds[1:]), axis=1),
         ct=np.ascontiguousarray(corners.T),
         ut=np.ascontiguousarray(u.T),
@@ -161,7 +159,7 @@ def _geometric_overlap(tab: _Table, tolerance: float, k: np.ndarray) -> np.ndarr
         if len(todo) == 0:
             break
         sub = cand[todo, part]
-        good, _ = _geometry(tab, tolerance, np.repeat(k[todo], sub.shape[1]), sub.reshape(-1),
+        good, _ = _geometry(tab, tolerance, k[todo].repeat(sub.shape[1]), sub.reshape(-1),
                             _BLEND_SAMPLES // 2)
         ok[todo, part] = good.reshape(sub.shape)
         todo = todo[~ok[todo].any(axis=1)]
@@ -195,7 +193,7 @@ def _bisect(
         d = min(depth, steps - done)
         mids = _tree(lo, hi, d)
         every = np.concatenate(mids, axis=1)  # (n, 2^d - 1)
-        good = predicate(np.repeat(np.arange(n), every.shape[1]), every.reshape(-1))
+        good = predicate(np.arange(n).repeat(every.shape[1]), every.reshape(-1))
         lo, hi = _descend(lo, hi, mids, good.reshape(n, -1))
         done += d
     return lo
@@ -319,7 +317,7 @@ def _within_limits(
     short piece is missed)."""
     m = len(k)
     offset = tab.duration.take(k) - overlap  # local time of segment k at the window start
-    switches = np.take(tab.pairs, k, axis=0)  # phase starts of segments k and k + 1
+    switches = tab.pairs.take(k, axis=0)  # phase starts of segments k and k + 1
     switches[:, :8] -= offset[:, None]
     extra = (switches[:, None, :] + _PLUS_MINUS_EPS).reshape(m, -1)  # (s - eps, s + eps)
     at = np.flatnonzero((extra > 0.0) & (extra < overlap[:, None]))
@@ -351,8 +349,8 @@ def _fails(
     # p = P_{k+1} + u_k (s_k - L_k) + u_{k+1} s_{k+1}, and its rates (per coordinate and
     # order, (3, 3, n)) superposed the same way, row by row (no broadcasting)
     sa, sb = s[:n] - tab.length.take(ka), s[n:]
-    ua, ub = np.take(tab.ut, ka, axis=1), np.take(tab.ut, kb, axis=1)
-    p = np.take(tab.ct, kb, axis=1)
+    ua, ub = tab.ut.take(ka, axis=1), tab.ut.take(kb, axis=1)
+    p = tab.ct.take(kb, axis=1)
     pr = np.empty((3, 3, n))
     for c in range(3):
         p[c] += ua[c] * sa

@@ -145,8 +145,8 @@ class TrajectoryPlanner:
         first = np.concatenate(([0], np.cumsum(counts)[:-1]))
         frac = (np.arange(len(seg)) - first[seg]) / (counts[seg] - 1)
         s = frac * lengths[seg]
-        pts = np.take(corners.T, seg, axis=1)  # coordinate rows (3, N)
-        pts += s * np.take(u.T, seg, axis=1)
+        pts = corners.T.take(seg, axis=1)  # coordinate rows (3, N)
+        pts += s * u.T.take(seg, axis=1)
         q, bad, _ = kin._ik_rates(pts, None, sgn)
         jump = np.zeros(len(seg), dtype=bool)
         jump[1:] = (np.abs(np.diff(q[0])) > math.pi) & (seg[1:] == seg[:-1])
@@ -185,7 +185,7 @@ class TrajectoryPlanner:
         frac = np.linspace(0.0, 1.0, _SHAPE_SAMPLES)
         pts = ct[:, :-1, None] + frac[None, None, :] * (lengths[None, :, None] * ut[:, :, None])
         _, _, dq_ds = kin._ik_rates(
-            pts.reshape(3, -1), np.repeat(ut, _SHAPE_SAMPLES, axis=1)[:, None], sgn,
+            pts.reshape(3, -1), ut.repeat(_SHAPE_SAMPLES, axis=1)[:, None], sgn,
             check_limits=False,
         )
         assert dq_ds is not None
@@ -244,8 +244,8 @@ class TrajectoryPlanner:
         m, n_s = taus.shape
         s, rates = prof.state(np.arange(m).repeat(n_s), taus.reshape(-1))
         k = pending.repeat(n_s)
-        uk = np.take(ut, k, axis=1)
-        p = np.take(ct, k, axis=1)
+        uk = ut.take(k, axis=1)
+        p = ct.take(k, axis=1)
         pr = np.empty((3, 3, len(k)))  # per coordinate and order, row by row
         for c in range(3):
             p[c] += uk[c] * s

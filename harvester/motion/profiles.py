@@ -14,6 +14,7 @@ import numpy as np
 import ruckig
 
 _VERIFY_SAMPLES = 32  # uniform time samples per segment when verifying limits
+_VERIFY_FRACTIONS = np.linspace(0.0, 1.0, _VERIFY_SAMPLES)
 
 
 @dataclass(frozen=True, eq=False)
@@ -98,13 +99,13 @@ class FlatProfiles:
         dur = self.duration[rows]
         tc = np.clip(tau, 0.0, dur)
         # the count of inner switches passed, added as int8 rows
-        inner = np.take(self.inner, rows, axis=1)
+        inner = self.inner.take(rows, axis=1)
         count = (tc >= inner[0]).view(np.int8)
         for switch in inner[1:]:
             count += (tc >= switch).view(np.int8)
         idx = 7 * rows
         idx += count
-        return dur, tc, np.take(self.coef, idx, axis=0).T
+        return dur, tc, self.coef.take(idx, axis=0).T
 
     def position(self, rows: np.ndarray, tau: np.ndarray) -> np.ndarray:
         """``s`` of :meth:`Profiles.evaluate`, bit for bit."""
@@ -252,7 +253,7 @@ def verify_times(bounds: np.ndarray) -> np.ndarray:
     uniform plus both sides of every phase switch."""
     dur = bounds[:, -1:]
     eps = 1e-9 * np.maximum(dur, 1e-12)
-    uniform = dur * np.linspace(0.0, 1.0, _VERIFY_SAMPLES)[None, :]
+    uniform = dur * _VERIFY_FRACTIONS[None, :]
     inner = bounds[:, 1:-1]
     return np.concatenate((uniform, inner - eps, inner + eps), axis=1)
 
