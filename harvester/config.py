@@ -64,11 +64,14 @@ class SeparationParams:
         0.005, "rise during the drag step and again during the push-back", unit="m", ge=0, le=0.1
     )
     swallow_rise: float = _field(
-        0.020,
+        0.008,
         "cutting height: how far above the target's top the open fingertips are when the "
-        "fingers close (a drag climbs its last 2 dz); the cutter, 6 mm below them, then cuts "
-        "the peduncle about 14 mm above the calyx, close to the berry's axis; the berry "
-        "hangs above the palm (71 mm below) and the IR sensors (40 mm below) see it",
+        "fingers close (a drag climbs its last 2 dz, so with a drag at least 2 dz); the "
+        "cutter, 6 mm below them, then cuts the peduncle just above the calyx (about 2 mm "
+        "above the measured top, leaving the short stalk a punnet wants), and the upper "
+        "finger plates stay below most of the neighbours hanging above the target. Not "
+        "from the paper, which gives no cutting height; 20 mm (the earlier default, the "
+        "simulator's calibration: --validate) caught those neighbours",
         unit="m",
         ge=0,
         le=0.1,
@@ -240,6 +243,14 @@ class GripperConfig:
         0.01, "finger opening fraction a closing finger must cover in stall_window_s",
         gt=0, le=1,
     )
+    ir_height: float = _field(
+        0.040,
+        "height of the gripper's IR sensors below the tool point (the open fingertips): "
+        "they see a berry whose body spans that height",
+        unit="m",
+        ge=0,
+        le=0.2,
+    )
     store_capacity: int = _field(
         5,
         "berries the gripper's internal store takes: each cut berry is stored and the arm "
@@ -399,6 +410,22 @@ class HarvestConfig:
     travel_clearance: float = _field(
         0.02, "travel height below the lowest entry point of the detected targets", unit="m",
         ge=0, le=0.5,
+    )
+    presence_check: str = _field(
+        "when_visible",
+        "where the IR sensors must see the berry (at the end of the central stage and "
+        "before the cut; not seen: berry_not_entered, berry_lost): 'always', or "
+        "'when_visible', only where the sensors (gripper.ir_height below the fingertips) "
+        "lie sensed_margin inside the berry's measured box. A berry swallowed low, or "
+        "short, spans no sensor: it is then taken on the camera's word (the fingers still "
+        "check for anything caught between them)",
+        choices=("always", "when_visible"),
+    )
+    sensed_margin: float = _field(
+        0.005,
+        "presence_check 'when_visible': how far inside the berry's measured box the IR "
+        "sensors must be for it to be checked",
+        unit="m", ge=0, le=0.05,
     )
     max_attempts: int = _field(50, "attempts per plant section at most", ge=1)
     sensor_timeout_s: float = _field(

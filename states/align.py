@@ -30,7 +30,7 @@ def approach(ctx: Context, target: Target) -> None:
     below the plants by a joint-interpolated move (the fastest; its arc stays between the
     two heights, below every detected target's entry point), and straight up to the entry
     height (below the target's bottom RoI layer)."""
-    plan = ctx.policy.plan(target, ctx.config.separation, ctx.tool_point())
+    plan = ctx.plan(target)
     entry = plan.waypoints[0]
     here = ctx.tool_point()
     safe = min(ctx.travel_height(), float(entry[2]))
@@ -69,7 +69,7 @@ def run(ctx: Context) -> str:
                 {"corrections_mm": [round(e * 1000, 2) for e in attempt.align_errors]},
             )
             attempt.target = estimate
-            attempt.plan = ctx.policy.plan(estimate, ctx.config.separation, ctx.tool_point())
+            attempt.plan = ctx.plan(estimate)
             ctx.store.set_plan(attempt.record_id, plan_record(attempt.plan))
             save_picture(ctx, estimate)
             move_through(ctx, attempt.plan.waypoints[:1])

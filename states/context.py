@@ -138,6 +138,12 @@ class Context:
             log=log,
         )
 
+    def plan(self, target: Target, gripper_xyz: np.ndarray | None = None) -> SeparationPlan:
+        """The policy's separation plan for ``target`` from ``gripper_xyz`` (default: the
+        tool point now)."""
+        tool = self.tool_point() if gripper_xyz is None else gripper_xyz
+        return self.policy.plan(target, self.config.separation, tool)
+
     def tool_point(self) -> np.ndarray:
         """The gripper's tool point now (from the measured joints)."""
         return self.kinematics.fk(np.asarray(self.devices.arm.read_state().position))

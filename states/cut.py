@@ -2,8 +2,9 @@
 
 Fingers that stop short of closed mean an obstacle is caught between them
 (``fingers_not_closed``), known as soon as they stop moving
-(:func:`~states.actions.closed_or_stalled`) rather than at the sensor timeout; a cutter
-that does not report done, or jams, is ``cut_failed``.
+(:func:`~states.actions.closed_or_stalled`) rather than at the sensor timeout; a berry the
+IR sensors should see and do not (:func:`~states.separate.presence_expected`) has been
+lost (``berry_lost``); a cutter that does not report done, or jams, is ``cut_failed``.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ from harvester.hardware import CutterState
 from harvester.records import FailureReason, Outcome
 from states.actions import StageAbort, closed_or_stalled, wait_for
 from states.context import Context
-from states.separate import record
+from states.separate import presence_expected, record
 
 
 def run(ctx: Context) -> str:
@@ -27,7 +28,7 @@ def run(ctx: Context) -> str:
             FailureReason.FINGERS_NOT_CLOSED,
             f"fingers stopped at {reading.finger_opening:.2f} open",
         )
-    if not reading.berry_present:
+    if not reading.berry_present and presence_expected(ctx):
         raise StageAbort(FailureReason.BERRY_LOST, "the berry left the gripper before the cut")
     gripper.cut()
     reading = wait_for(ctx, lambda r: r.cutter in (CutterState.DONE, CutterState.JAMMED), timeout)

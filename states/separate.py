@@ -3,7 +3,7 @@
 * ``bottom_push``: open the fingers below layer 4 and push (single or zig-zag) as planned;
 * ``upward_zigzag``: rise through layers 3 and 2 (zig-zag where planned) to swallow the
   berry, watching the IR sensors: a berry far off-centre means an obstacle came in too; at
-  the top the berry must be inside;
+  the top the berry must be inside, where the sensors span it (``harvest.presence_check``);
 * ``drag``: with the berry inside, drag towards the free side while rising, push back.
 
 Each child plans nothing itself: the plan was made in ``align`` from the settled target.
@@ -24,6 +24,7 @@ from states.actions import (
 )
 from states.align import relocate
 from states.context import Context
+from states.sensing import ir_sees
 
 #: A sensor condition must hold this long before it stops a motion (one noisy sample
 #: does not abort an attempt), s.
@@ -50,6 +51,19 @@ def record(ctx: Context, stage: str, outcome: Outcome, **detail: object) -> None
 def _plan(ctx: Context):
     assert ctx.attempt is not None and ctx.attempt.plan is not None
     return ctx.attempt.plan
+
+
+def presence_expected(ctx: Context) -> bool:
+    """Whether the IR sensors must see the target now: always, or with
+    ``harvest.presence_check`` ``"when_visible"`` only where they lie inside its measured
+    box (:func:`states.sensing.ir_sees`)."""
+    h = ctx.config.harvest
+    if h.presence_check == "always":
+        return True
+    assert ctx.attempt is not None
+    box = ctx.attempt.target.box
+    return ir_sees(float(ctx.tool_point()[2]), float(box.lo[2]), float(box.hi[2]),
+                   ctx.config.gripper.ir_height, h.sensed_margin)
 
 
 def bottom_push(ctx: Context) -> str:
@@ -81,18 +95,20 @@ def _realign(ctx: Context) -> float:
     ctx.log.info("realign_after_push", attempt=attempt.record_id, moved_mm=round(moved * 1000, 2))
     if moved > ctx.config.harvest.align_tolerance:
         attempt.target = new
-        attempt.plan = ctx.policy.plan(new, ctx.config.separation, ctx.tool_point())
+        attempt.plan = ctx.plan(new)
     return moved
 
 
 def upward_zigzag(ctx: Context) -> str:
     plan = _plan(ctx)
     move_through(ctx, plan.stage("central"), gripper_monitor(ctx, off_centre(ctx), SENSOR_HOLD_S))
-    reading = wait_for(ctx, lambda r: r.berry_present, 0.2)
-    if not reading.berry_present:
-        raise StageAbort(FailureReason.BERRY_NOT_ENTERED, "no berry inside the gripper")
+    checked = presence_expected(ctx)
+    if checked:
+        reading = wait_for(ctx, lambda r: r.berry_present, 0.2)
+        if not reading.berry_present:
+            raise StageAbort(FailureReason.BERRY_NOT_ENTERED, "no berry inside the gripper")
     kinds = [u.kind for u in plan.central]
-    record(ctx, "central", Outcome.SUCCESS, kinds=kinds)
+    record(ctx, "central", Outcome.SUCCESS, kinds=kinds, presence_checked=checked)
     return "swallowed" if plan.top is None else "swallowed_drag"
 
 

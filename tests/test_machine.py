@@ -67,7 +67,11 @@ def test_two_isolated_berries_are_picked_in_order(tmp_path):
 
 
 def test_blind_gripper_aborts_and_the_next_target_is_tried(tmp_path):
-    r, store, m = make(tmp_path, [berry(0.06, 0.40, 0.32), berry(-0.04, 0.42, 0.28)], blind=True)
+    # the IR sensors must see every berry (by default only where they span it: test_sensing)
+    always = dataclasses.replace(
+        CONFIG, harvest=dataclasses.replace(CONFIG.harvest, presence_check="always"))
+    r, store, m = make(tmp_path, [berry(0.06, 0.40, 0.32), berry(-0.04, 0.42, 0.28)],
+                       config=always, blind=True)
     assert m.run() == "done"
     assert compact(m.ctx.history).count("abort") == 2
     recs = store.attempts()

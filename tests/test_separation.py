@@ -22,7 +22,9 @@ from harvester.planning.separation import (
     upward_push,
 )
 
-P = SeparationParams()
+#: The worked examples close the fingers 20 mm above the target (the default is lower:
+#: test_the_default_cutting_height_is_the_drags_climb_above_the_top).
+P = SeparationParams(swallow_rise=0.020)
 S = 1 / math.sqrt(2)
 C22, S22 = math.cos(math.pi / 8), math.sin(math.pi / 8)  # 0.92388, 0.38268
 
@@ -331,10 +333,26 @@ def test_plan_separation_waypoints_fig11a():
     close(low.waypoints[-3:, 2], [0.34, 0.35, 0.36], atol=1e-12)
 
 
+def test_the_default_cutting_height_is_the_drags_climb_above_the_top():
+    # 8 mm above the top, below the drag's 2 dz = 10 mm: with a drag the central stage ends
+    # at the target's top (no swallow waypoint) and the drag climbs to 10 mm above it
+    lo, hi = np.array([0.0, 0.40, 0.30]), np.array([0.03, 0.43, 0.34])
+    occupancy = np.zeros((4, 3, 3), dtype=bool)
+    occupancy[0] = layer_from_blocks({"C_C", "L_C", "L_F", "C_F"})
+    d = SeparationParams()
+    assert d.swallow_rise == 0.008
+    dragged = plan_separation(occupancy, lo, hi, d)
+    assert "swallow" not in dragged.labels
+    close(dragged.waypoints[-3:, 2], [0.34, 0.345, 0.35], atol=1e-12)
+    straight = plan_separation(np.zeros((4, 3, 3), dtype=bool), lo, hi, d)
+    assert straight.labels[-1] == "swallow"
+    assert straight.waypoints[-1][2] == pytest.approx(0.348)
+
+
 def test_plan_separation_bottom_and_central_zigzag():
     lo, hi = np.array([0.0, 0.40, 0.30]), np.array([0.03, 0.43, 0.34])
     layers = [set(), {"C_C", "R_C"}, {"C_F", "C_R"}, {"L_R", "C_R", "R_R"}]
-    plan = plan_separation(layers, lo, hi, SeparationParams(n_up=2))
+    plan = plan_separation(layers, lo, hi, SeparationParams(n_up=2, swallow_rise=0.020))
     no_swallow = plan_separation(layers, lo, hi, SeparationParams(n_up=2, swallow_rise=0.0))
     assert "swallow" not in no_swallow.labels and "swallow" in plan.labels
     c = np.array([0.015, 0.415])

@@ -3,6 +3,7 @@ fixed hand-made set of attempts with exact expected values."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
@@ -12,6 +13,7 @@ from harvester.app.evaluation import field, harvest, validation
 from harvester.app.evaluation.harvest import AttemptResult
 from harvester.app.evaluation.validation import format_validation, to_json, validate
 from harvester.app.stats import wilson
+from harvester.config import Config
 from sim_drivers.version import describe
 
 SIM = {"version": 7, "digest": "0123456789abcdef"}
@@ -236,6 +238,9 @@ def test_validate_command_on_fixed_attempts(tmp_path, capsys, monkeypatch, holds
 
     def fake(cultivar, seeds, policies, config, workers=1, progress=None, log_dir=None):
         seen.append((cultivar, list(seeds), list(policies)))
+        # the simulator is checked with the controller it was calibrated with
+        assert config.harvest.presence_check == "always"
+        assert config.separation.swallow_rise == validation.FIELD_SWALLOW_RISE == 0.020
         return {p: fixed[(cultivar, p)] for p in policies}
 
     monkeypatch.setattr(harvest, "run_evaluation", fake)
@@ -254,6 +259,15 @@ def test_validate_command_on_fixed_attempts(tmp_path, capsys, monkeypatch, holds
         saved = json.loads((tmp_path / cultivar / "results.json").read_text())
         assert saved["cultivar"] == cultivar and set(saved["attempts"]) == {"none", "paper"}
         assert (tmp_path / cultivar / "comparison.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_the_field_controller_changes_only_the_presence_check_and_the_cutting_height():
+    base = Config()
+    got = validation.field_controller(base)
+    assert got.harvest == dataclasses.replace(base.harvest, presence_check="always")
+    assert got.separation == dataclasses.replace(base.separation, swallow_rise=0.020)
+    assert dataclasses.replace(got, harvest=base.harvest, separation=base.separation) == base
+    assert base.harvest.presence_check == "when_visible"  # the defaults are not that
 
 
 @pytest.mark.slow

@@ -257,7 +257,7 @@ class Debugger:
             return ctx.attempt.plan, False
         try:  # before alignment: what the policy would do from here
             tool = ctx.tool_point() if self.pending is None else self.pending[0]
-            return ctx.policy.plan(ctx.attempt.target, ctx.config.separation, tool), True
+            return ctx.plan(ctx.attempt.target, tool), True
         except Exception:
             return None, False
 

@@ -128,6 +128,7 @@ def _validate(args: argparse.Namespace, config: Config) -> int:
         raise UsageError("--validate runs every cultivar and policy: it takes no "
                          "--cultivar or --policy")
     out = output_dir(args.out) if args.out else None
+    config = validation.field_controller(config)
     dirs = {c: None if out is None else output_dir(out / c) for c in validation.VALIDATION_RUNS}
     seeds = _seeds(args, validation.VALIDATION_FIRST_SEED, VALIDATE_SCENES)
     attempts: dict[tuple[str, str], list] = {}

@@ -18,7 +18,7 @@ rows are predictions, checked by whether the field rate lies inside the simulate
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -35,6 +35,7 @@ from harvester.app.evaluation.field import (
 from harvester.app.evaluation.grading import GRADING_TEXT, GRADING_VERSION
 from harvester.app.evaluation.harvest import STAGES, AttemptResult, stage_attempts
 from harvester.app.stats import wilson
+from harvester.config import Config
 
 #: Seeds below this one are the calibration's; a validation uses fresh ones.
 CALIBRATION_SEEDS_BELOW = 10_000
@@ -47,6 +48,23 @@ VALIDATION_RUNS: dict[str, tuple[str, ...]] = {
     "murano": ("none", "paper"),
     "malling_centenary": ("none", "paper"),
 }
+
+def field_controller(config: Config) -> Config:
+    """``config`` with the controller settings the simulator was calibrated with (the
+    controller of simulator version 4's calibration, the closest to the paper's field
+    robot): the berry must be seen by the IR sensors wherever the controller checks it,
+    and the fingers close 20 mm above the target. ``--validate`` checks the simulator,
+    not the controller, so it runs this controller whatever the defaults are; a better
+    controller is measured by ``evaluate`` without ``--validate``."""
+    return replace(
+        config,
+        harvest=replace(config.harvest, presence_check="always"),
+        separation=replace(config.separation, swallow_rise=FIELD_SWALLOW_RISE),
+    )
+
+
+#: The swallow rise of :func:`field_controller` [m].
+FIELD_SWALLOW_RISE = 0.020
 
 #: Policies whose rows are predictions (not calibrated).
 PREDICTION_POLICIES: tuple[str, ...] = ("paper",)
