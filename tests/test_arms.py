@@ -110,7 +110,7 @@ def test_two_arms_harvest_a_short_row_both_pick_and_keep_the_clearance() -> None
     config = Config()
     config = dataclasses.replace(config,
                                  harvest=dataclasses.replace(config.harvest, max_attempts=3))
-    run = run_row(RowJob("malling_centenary", 2, "paper", 2, config))
+    run = run_row(RowJob("malling_centenary", 5, "paper", 2, config))
     assert run.clearance is not None
     assert run.clearance["violations"] == 0
     assert run.clearance["min_row_distance"] >= 0.25

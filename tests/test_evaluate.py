@@ -112,12 +112,14 @@ def test_evaluate_on_a_few_scenes_matches_the_records(tmp_path, capsys) -> None:
 
 @pytest.mark.slow
 def test_a_neighbour_cut_with_the_target_is_graded_a_failure_in_simulation() -> None:
-    """Murano seed 23 (simulator version 3), no separation: one attempt cuts a body that
+    """Murano seed 23 (simulator version 3), no separation, the controller of the
+    calibration (fingers closing 20 mm above the target): one attempt cuts a body that
     came into the cup with the target. The controller records a success; the evaluation
     grades it as the field's observers would (harvester/app/evaluation/grading.py)."""
+    from harvester.app.evaluation.validation import field_controller
     from harvester.records import Outcome
 
-    rows = run_evaluation("murano", [23], ["none"], Config())["none"]
+    rows = run_evaluation("murano", [23], ["none"], field_controller(Config()))["none"]
     regraded = [a for a in rows if a.record is not None and a.record.outcome is Outcome.SUCCESS
                 and not a.success]
     assert [(a.failure_reason, a.failure_stage) for a in regraded] == [("obstacle_cut", "top")]

@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from harvester.app.compose import run_harvest
+from harvester.app.evaluation.validation import field_controller
 from harvester.app.report import phase_times
 from harvester.config import Config
 from harvester.planning.separation import plan_separation
@@ -136,14 +137,15 @@ def test_an_isolated_berry_is_picked_with_straight_moves(tmp_path: Path) -> None
 
 
 def test_an_obstacle_below_triggers_the_push_the_planner_chose(tmp_path: Path) -> None:
-    run = harvest(tmp_path, scenario="obstacle_below")
+    # the controller of the calibration: fingers closing 20 mm above the target
+    run = harvest(tmp_path, scenario="obstacle_below", config=field_controller(Config()))
     rec = run.records[0]
     occupancy = np.asarray(rec.occupancy, dtype=bool)
     assert occupancy[3].any() and not occupancy[:3].any()
     assert run.attempt_states() == [*ATTEMPT_STATES, "cut", "retreat"]
     # the executed plan is the planner's own for the recorded target and occupancy
     lo, hi = (np.asarray(v) for v in rec.target["box"])
-    expected = plan_separation(occupancy, lo, hi, Config().separation,
+    expected = plan_separation(occupancy, lo, hi, field_controller(Config()).separation,
                                np.asarray(rec.plan["waypoints"])[0])
     assert rec.plan["bottom"]["kind"] == expected.bottom.kind == "single"
     np.testing.assert_allclose(rec.plan["bottom"]["direction"], expected.bottom.direction)
@@ -151,22 +153,40 @@ def test_an_obstacle_below_triggers_the_push_the_planner_chose(tmp_path: Path) -
     assert run.summary["successes"] == 1
     assert run.robot.truth.cut() == [target_id(run.robot)]
     assert_recorded(run)
+    # The default cutting height (8 mm) is the known cost of closing low: the obstacle's
+    # peduncle runs up beside the target's, still inside the cutter slot 2 mm above the
+    # calyx, and is cut with it (the grading's obstacle_cut, docs/effectiveness.md).
+    (tmp_path / "low").mkdir()
+    low = harvest(tmp_path / "low", scenario="obstacle_below")
+    assert low.attempt_states() == [*ATTEMPT_STATES, "cut", "retreat"]
+    assert low.records[0].plan["bottom"]["kind"] == "single"
+    cut = low.robot.truth.cut()
+    assert target_id(low.robot) in cut and len(cut) == 2
 
 
 def test_an_obstacle_above_triggers_drag_and_push_back(tmp_path: Path) -> None:
     """Layer 1's central block occupied: the paper policy drags the target away and pushes
-    it back (planned and executed as such). On simulator version 2 the drag does not save
-    this attempt: the green berry resting 4 mm above the target's calyx is back over the
-    cup after the push-back, all six fingertips close on it (the most open finger reads
-    0.19) and the attempt is aborted with nothing cut; without the drag the same happens.
-    (Version 1's three fingers, averaged, let the fingers "close" around it.)"""
+    it back (planned and executed as such). With the fingers closing at the drag's climb
+    above the target (10 mm, the default) the cut berry is picked; the green berry resting
+    4 mm above its calyx stays above the fingers. With the calibration's controller
+    (closing 20 mm above) the drag does not save this attempt: the green berry is back
+    over the cup after the push-back, all six fingertips close on it (the most open finger
+    reads 0.19) and the attempt is aborted with nothing cut; without the drag the same
+    happens. (Simulator version 1's three fingers, averaged, let the fingers "close"
+    around it.)"""
     drag_points: list[np.ndarray] = []
 
     def watch_drag(state: str, ctx: Any, robot: SimRobot, seen: dict[str, Any]) -> None:
         ctx.on_cycle = ((lambda c, info: drag_points.append(info.point))
                         if state == "separate.drag" else None)
 
-    run = harvest(tmp_path, scenario="obstacle_above", hook=watch_drag)
+    picked = harvest(tmp_path, scenario="obstacle_above")
+    assert picked.attempt_states() == [*ATTEMPT_STATES, "separate.drag", "cut", "retreat"]
+    assert picked.summary["successes"] == 1
+    assert picked.robot.truth.cut() == [target_id(picked.robot)]
+    (tmp_path / "high").mkdir()
+    run = harvest(tmp_path / "high", scenario="obstacle_above", hook=watch_drag,
+                  config=field_controller(Config()))
     rec = run.records[0]
     occupancy = np.asarray(rec.occupancy, dtype=bool)
     assert occupancy[0, 1, 1]  # layer 1, C_C
@@ -192,13 +212,14 @@ def test_an_obstacle_above_triggers_drag_and_push_back(tmp_path: Path) -> None:
     timeout = Config().harvest.sensor_timeout_s
     assert phases["sensor_wait"] < timeout - 0.5
     (tmp_path / "waited").mkdir()
+    high = field_controller(Config())
     waited = harvest(tmp_path / "waited", scenario="obstacle_above",
-                     config=dataclasses.replace(Config(), gripper=dataclasses.replace(
-                         Config().gripper, stall_window_s=0.0)))
+                     config=dataclasses.replace(high, gripper=dataclasses.replace(
+                         high.gripper, stall_window_s=0.0)))
     assert waited.summary["failure_reasons"] == {"fingers_not_closed": 1}
     assert waited.robot.truth.cut() == []
     assert phase_times(waited.records[0])["sensor_wait"] >= timeout
-    straight = harvest(tmp_path, policy="none", scenario="obstacle_above")
+    straight = harvest(tmp_path, policy="none", scenario="obstacle_above", config=high)
     assert straight.summary["failure_reasons"] == {"fingers_not_closed": 1}
     assert "separate.drag" not in straight.states
 
