@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from states.actions import move_through
+from states.actions import gripper_evidence, move_through
 from states.context import Context
 from states.retreat import finish
 
@@ -19,6 +19,8 @@ def run(ctx: Context) -> str:
         stage=None if reason is None else reason[1],
         detail=None if reason is None else reason[2],
     )
+    if ctx.attempt is not None:
+        ctx.attempt.evidence["abort"] = gripper_evidence(ctx)  # before the fingers open
     ctx.devices.gripper.open()
     here = ctx.tool_point()
     safe = ctx.travel_height()

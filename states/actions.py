@@ -11,6 +11,7 @@ machine turns the first into ``abort`` (:func:`abort_reason` names it) and the o
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -136,6 +137,22 @@ def check_gripper(reading: GripperReading) -> None:
     """A gripper that reports a fault stops everything."""
     if reading.fault:
         raise DeviceFault(f"gripper: {reading.fault}")
+
+
+def gripper_evidence(ctx: Context) -> dict[str, Any]:
+    """One gripper reading and the tool point, as plain rounded numbers for a record:
+    ``tool_mm``, ``opening`` (the most open finger), ``berry_present``, ``offset_mm``,
+    ``ir`` (each sensor's reading), ``cutter``, ``stored``."""
+    r = ctx.devices.gripper.read()
+    return {
+        "tool_mm": [round(float(v) * 1000, 1) for v in ctx.tool_point()],
+        "opening": round(float(r.finger_opening), 3),
+        "berry_present": bool(r.berry_present),
+        "offset_mm": [round(float(v) * 1000, 1) for v in r.berry_offset],
+        "ir": [round(float(v), 3) for v in r.ir],
+        "cutter": r.cutter.value,
+        "stored": int(r.stored),
+    }
 
 
 def wait_for(

@@ -36,6 +36,11 @@ class Attempt:
     stages: dict[str, Outcome] = field(default_factory=dict)
     #: The correction of each closed-loop alignment step [m] (the last one within tolerance).
     align_errors: list[float] = field(default_factory=list)
+    #: What the gripper reported at the moments that explain a failure
+    #: (:func:`states.actions.gripper_evidence`): ``"central_end"`` when the central stage
+    #: ended, ``"abort"`` when the attempt was aborted (the arm braked, the fingers not yet
+    #: opened); kept with a failed attempt's record (``harvester report --failures``).
+    evidence: dict[str, dict[str, Any]] = field(default_factory=dict)
 
 
 @dataclass

@@ -60,9 +60,11 @@ def finish(ctx: Context, success: bool) -> None:
     )
     if stage in ("bottom", "central", "top"):
         record(ctx, stage, Outcome.FAILURE, reason=reason.value if reason else None)
-    # where the attempt's time went (``states.phases``): detect and the manipulation time
+    # where the attempt's time went (``states.phases``): detect and the manipulation time;
+    # for a failure also what the gripper read when it went wrong (Attempt.evidence)
+    evidence = {} if success else {"evidence": attempt.evidence}
     record(ctx, "whole", Outcome.SUCCESS if success else Outcome.FAILURE,
-           phases=ctx.phases.take(ctx.devices.clock()))
+           phases=ctx.phases.take(ctx.devices.clock()), **evidence)
     ctx.results.append(
         AttemptSummary(
             record_id=attempt.record_id,

@@ -17,6 +17,7 @@ from harvester.perception.roi import stage_obstacles
 from harvester.records import FailureReason, Outcome
 from states.actions import (
     StageAbort,
+    gripper_evidence,
     gripper_monitor,
     move_through,
     off_centre,
@@ -102,6 +103,8 @@ def _realign(ctx: Context) -> float:
 def upward_zigzag(ctx: Context) -> str:
     plan = _plan(ctx)
     move_through(ctx, plan.stage("central"), gripper_monitor(ctx, off_centre(ctx), SENSOR_HOLD_S))
+    assert ctx.attempt is not None
+    ctx.attempt.evidence["central_end"] = gripper_evidence(ctx)
     checked = presence_expected(ctx)
     if checked:
         reading = wait_for(ctx, lambda r: r.berry_present, 0.2)

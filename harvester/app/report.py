@@ -197,6 +197,107 @@ def compute(records: Iterable[AttemptRecord]) -> dict[str, Any]:
     }
 
 
+#: Finger openings (fraction of fully open) that split fingers that stopped on something:
+#: at or above the first, a body about a berry's size between them; below the second, a
+#: stem, a peduncle or a small flower; between, a body beside the target.
+WIDE_OPENING, NARROW_OPENING = 0.5, 0.2
+
+
+def _evidence(record: AttemptRecord) -> dict[str, Any]:
+    whole = record.stages.get("whole")
+    detail = None if whole is None else whole.detail
+    raw = detail.get("evidence") if isinstance(detail, dict) else None
+    return raw if isinstance(raw, dict) else {}
+
+
+def _number(value: Any) -> float | None:
+    return float(value) if isinstance(value, (int, float)) and math.isfinite(value) else None
+
+
+def failure_mechanism(record: AttemptRecord) -> str:
+    """How a failed attempt went wrong, from what its record keeps: the reason, what the
+    gripper read when it was aborted (``evidence``, :attr:`states.context.Attempt.evidence`)
+    and the plan (which stages pushed or dragged) with the target's occupied blocks.
+
+    Fingers that stopped are split by how far open they stopped (:data:`WIDE_OPENING`,
+    :data:`NARROW_OPENING`) and by the top layer: obstacles in layer 1 with no drag
+    planned (its central block free, so the paper drags nothing) point at the top;
+    after a drag, at what the drag left. Other reasons keep their name, with what the
+    record adds (a target the push moved, a body off-centre). Records made before the
+    evidence was kept give the reason alone."""
+    reason = record.failure_reason or "unknown"
+    abort = _evidence(record).get("abort")
+    abort = abort if isinstance(abort, dict) else {}
+    plan = record.plan if isinstance(record.plan, dict) else {}
+    dragged = isinstance(plan.get("top"), dict) and bool(plan["top"])
+    occupancy = None
+    if record.occupancy is not None:
+        occ = np.asarray(record.occupancy, dtype=bool)
+        occupancy = occ if occ.shape == (4, 3, 3) else None
+    if reason == FailureReason.FINGERS_NOT_CLOSED.value:
+        opening = _number(abort.get("opening"))
+        if opening is None:
+            size = "fingers stopped"
+        elif opening >= WIDE_OPENING:
+            size = "fingers stopped wide open (a berry-sized body between them)"
+        elif opening >= NARROW_OPENING:
+            size = "fingers stopped half closed (a body beside the target)"
+        else:
+            size = "fingers stopped nearly closed (a stem, peduncle or small flower)"
+        if dragged:
+            return f"{size}; after a drag"
+        if occupancy is not None and occupancy[0].any():
+            return f"{size}; layer 1 occupied, no drag planned"
+        return f"{size}; layer 1 free"
+    if reason == FailureReason.BERRY_NOT_ENTERED.value:
+        bottom = record.stages.get("bottom")
+        moved = bottom.detail.get("realigned_mm") if bottom and bottom.detail else None
+        moved = _number(moved)
+        if moved is not None and moved > 10.0:
+            return "berry not in the cup; the push moved the target more than 10 mm"
+        return "berry not in the cup at the central stage's end"
+    if reason == FailureReason.OBSTACLE_CAPTURED.value:
+        return "a body off-centre in the cup while rising"
+    if reason == FailureReason.BERRY_LOST.value:
+        where = "during the retreat" if record.failure_stage == "whole" else "before the cut"
+        return f"berry lost {where}"
+    return reason
+
+
+def mechanisms(records: Iterable[AttemptRecord], examples: int = 5) -> list[dict[str, Any]]:
+    """The failed finished attempts grouped by :func:`failure_mechanism`, most frequent
+    first: each group's mechanism, count, share of the failures, stages and the first
+    ``examples`` attempt ids."""
+    failed = [r for r in records if r.outcome is Outcome.FAILURE]
+    groups: dict[str, list[AttemptRecord]] = {}
+    for r in failed:
+        groups.setdefault(failure_mechanism(r), []).append(r)
+    out = []
+    for name, rs in sorted(groups.items(), key=lambda kv: (-len(kv[1]), kv[0])):
+        out.append({
+            "mechanism": name,
+            "count": len(rs),
+            "share": len(rs) / len(failed),
+            "stages": dict(sorted(Counter(r.failure_stage or "whole" for r in rs).items())),
+            "attempts": [r.id for r in rs[:examples]],
+        })
+    return out
+
+
+def format_mechanisms(groups: list[dict[str, Any]]) -> str:
+    """The ``--failures`` table for a person."""
+    out = ["Failures by mechanism (from the gripper's readings when each attempt was "
+           "aborted, the plan and the occupied blocks)"]
+    if not groups:
+        out.append("  (no failures)")
+    for g in groups:
+        stages = ", ".join(f"{s} {n}" for s, n in g["stages"].items())
+        ids = ", ".join(str(i) for i in g["attempts"])
+        out.append(f"  {g['count']:>5d} {100 * g['share']:>6.1f} %  {g['mechanism']}")
+        out.append(f"  {'':>14s}stages: {stages}; attempts {ids}")
+    return "\n".join(out)
+
+
 def paper_category(name: str) -> str | None:
     """The paper's Table 2 category (``"<stage>.<n>"``) of a failure reason name, if any."""
     try:
@@ -321,6 +422,9 @@ def add_subcommands(sub: Any) -> None:
     add_db(p)
     add_int(p, "--run", many=True, help="only this run (repeatable)")
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    p.add_argument("--failures", action="store_true",
+                   help="also group the failures by mechanism (what the gripper read when "
+                   "each was aborted, the plan, the occupied blocks)")
     p.add_argument("--png", metavar="FILE", help="also draw the success rates as a bar chart")
     p.add_argument(
         "--html",
@@ -340,10 +444,15 @@ def _report_command(args: Any, config: Any) -> int:
     png = output_file(args.png, "--png") if args.png else None
     page = output_file(args.html, "--html") if args.html else None
     rep = compute(records)
+    groups = mechanisms(records) if args.failures else None
+    if groups is not None:
+        rep["failure_mechanisms"] = groups
     if args.json:
         print(json.dumps(rep, sort_keys=True))
     else:
         print(format_report(rep, f"harvest report: {args.db}"))
+        if groups is not None:
+            print("\n" + format_mechanisms(groups))
     if png is not None:
         path = draw_success_rates(rep, png)
         if not args.json:

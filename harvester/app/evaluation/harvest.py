@@ -54,6 +54,10 @@ class AttemptResult:
     damaged: int  # non-target berries hit harder than the damage threshold
     #: seconds per phase (``harvester.stages.PHASES``), as the controller recorded them
     phases: dict[str, float] = field(default_factory=dict)
+    #: how a failure went wrong: :func:`harvester.app.report.failure_mechanism` of the
+    #: controller's failure, or the grading's reason for a controller success it failed
+    #: (``obstacle_cut``, ``target_not_cut``); ``None`` for a success
+    mechanism: str | None = None
     # For the evaluation's page (harvester.app.html_report), not scored and not saved in
     # results.json: the attempt's record and its camera picture at alignment.
     record: AttemptRecord | None = field(default=None, compare=False, repr=False,
@@ -101,7 +105,7 @@ def _run_scene(job: SceneJob) -> list[AttemptResult]:
     (:mod:`harvester.app.evaluation.grading`)."""
     from harvester.app.compose import run_harvest
     from harvester.app.evaluation.grading import Truth, grade, origin_layer
-    from harvester.app.report import phase_times, stage_obstacles
+    from harvester.app.report import failure_mechanism, phase_times, stage_obstacles
     from harvester.records import AttemptStore, Outcome
 
     config = job.config
@@ -167,6 +171,8 @@ def _run_scene(job: SceneJob) -> list[AttemptResult]:
             manipulation_time_s=float(rec.manipulation_time_s or 0.0),
             damaged=damage.get(rec.id, 0),
             phases=phase_times(rec) or {},
+            mechanism=None if g.success else (
+                failure_mechanism(rec) if rec.outcome is Outcome.FAILURE else g.failure_reason),
             record=rec,
             image=images[rec.id],
         ))
@@ -271,6 +277,9 @@ def aggregate(attempts: list[AttemptResult]) -> dict[str, Any]:
                                      "failure": _mean([a.manipulation_time_s for a in bad])},
         "mean_phase_time_s": phase_means((a.success, a.phases or None) for a in attempts),
         "failure_reasons": {k: dict(sorted(v.items())) for k, v in sorted(reasons.items())},
+        "failure_mechanisms": dict(sorted(
+            Counter(a.mechanism for a in bad if a.mechanism is not None).items(),
+            key=lambda kv: (-kv[1], kv[0]))),
         "damaged_per_attempt": (sum(a.damaged for a in attempts) / n) if n else 0.0,
     }
 
@@ -358,6 +367,13 @@ def format_comparison(cultivar: str, seeds: Sequence[int],
         parts = [f"{stage}: " + ", ".join(f"{k} x{v}" for k, v in r.items())
                  for stage, r in figures[p]["failure_reasons"].items()]
         lines.append(f"  {p}: " + ("; ".join(parts) if parts else "none"))
+    if any(figures[p].get("failure_mechanisms") for p in policies):
+        lines.append("")
+        lines.append("Failure mechanisms (what the gripper read when each attempt was aborted, "
+                     "the plan, the occupied blocks; harvester report --failures):")
+        for p in policies:
+            for name, n in (figures[p].get("failure_mechanisms") or {}).items():
+                lines.append(f"  {p}: {n:>4d} x {name}")
     return "\n".join(lines)
 
 
