@@ -85,10 +85,13 @@ class SeparationParams:
         le=2.0,
     )
     drag_opening: float = _field(
-        0.3,
-        "finger opening (fraction) held during the in-hand drag and push-back: the berry "
-        "cannot slip out between the fingers and the narrowed mouth leaves the upper "
-        "obstacles outside; the fingers close fully for the cut",
+        0.0,
+        "finger opening (fraction) the fingers close to before the in-hand drag and hold "
+        "through it and the push-back: 0 closes them on the peduncle, so the drag pulls the "
+        "berry by its stem with the cup shut over it (nothing above can come in) and pulls "
+        "it out from a body the fingers stopped on; they close fully again for the cut. "
+        "0.3 (the earlier default, the simulator's calibration) left the upper obstacles a "
+        "way in (docs/effectiveness.md)",
         ge=0,
         le=1.0,
     )
@@ -410,6 +413,12 @@ class HarvestConfig:
     travel_clearance: float = _field(
         0.02, "travel height below the lowest entry point of the detected targets", unit="m",
         ge=0, le=0.5,
+    )
+    rise_on_the_way: bool = _field(
+        True,
+        "the joint-interpolated travel to a target ends at its entry point, rising on the "
+        "way, where that stays below every detected target's bottom RoI layer (by 5 mm): "
+        "no stop below the entry point and no separate straight rise",
     )
     presence_check: str = _field(
         "when_visible",

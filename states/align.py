@@ -24,18 +24,36 @@ from states.context import Context
 from states.detect import locate
 
 
+def rise_on_the_way(entry_z: float, lowest_entry: float | None, approach_clearance: float,
+                    margin: float = 0.005) -> bool:
+    """Whether the travel to a target's entry point (height ``entry_z``) may rise on the
+    way: its arc stays between the travel height and ``entry_z``, and every detected
+    target's bottom RoI layer begins ``approach_clearance`` above its entry point, the
+    lowest of which is ``lowest_entry``; so rising on the way is clear of them all when
+    ``entry_z`` is at least ``margin`` below ``lowest_entry + approach_clearance``."""
+    if lowest_entry is None:
+        return False
+    return entry_z <= lowest_entry + approach_clearance - margin
+
+
 def approach(ctx: Context, target: Target) -> None:
     """Travel from the tool to straight below the target's entry point: straight down to
     the travel height (:meth:`~states.context.Context.travel_height`) if above it, across
     below the plants by a joint-interpolated move (the fastest; its arc stays between the
     two heights, below every detected target's entry point), and straight up to the entry
-    height (below the target's bottom RoI layer)."""
+    height (below the target's bottom RoI layer). With ``harvest.rise_on_the_way`` the
+    joint move ends at the entry point itself where that stays below every detected
+    target's bottom layer (:func:`rise_on_the_way`): no stop below it."""
     plan = ctx.plan(target)
     entry = plan.waypoints[0]
     here = ctx.tool_point()
     safe = min(ctx.travel_height(), float(entry[2]))
     if here[2] > safe + 1e-6:
         move_through(ctx, np.array([[here[0], here[1], safe]]))
+    if ctx.config.harvest.rise_on_the_way and rise_on_the_way(
+            float(entry[2]), ctx.lowest_entry, ctx.config.separation.approach_clearance):
+        move_joint(ctx, entry)
+        return
     move_joint(ctx, np.array([entry[0], entry[1], safe]))
     if entry[2] > safe + 1e-6:
         move_through(ctx, entry[None, :])

@@ -111,6 +111,9 @@ class Context:
     #: The height the tool travels at between targets, set by ``detect`` from the targets
     #: it found (:func:`states.detect.travel_height`); ``None``: ``harvest.safe_z``.
     travel_z: float | None = None
+    #: The lowest entry height (each plan's first waypoint) of the targets ``detect`` found
+    #: last; ``None`` before any or when it found none.
+    lowest_entry: float | None = None
 
     def travel_height(self) -> float:
         """:attr:`travel_z`, or ``harvest.safe_z`` before any detection."""

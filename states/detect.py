@@ -85,9 +85,10 @@ def find_candidates(ctx: Context) -> list[Target]:
             continue
         candidates.append(t)
     h = ctx.config.harvest
+    entries = [z for z in (entry_z(ctx, t) for t in targets) if np.isfinite(z)]
+    ctx.lowest_entry = min(entries) if entries else None
     if h.travel_from_detections:
-        ctx.travel_z = travel_height([entry_z(ctx, t) for t in targets], h.safe_z,
-                                     h.travel_clearance)
+        ctx.travel_z = travel_height(entries, h.safe_z, h.travel_clearance)
     ctx.log.info("detected", berries=len(targets), candidates=len(candidates),
                  travel_z=round(ctx.travel_height(), 4))
     return candidates

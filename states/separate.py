@@ -17,6 +17,7 @@ from harvester.perception.roi import stage_obstacles
 from harvester.records import FailureReason, Outcome
 from states.actions import (
     StageAbort,
+    closed_or_stalled,
     gripper_evidence,
     gripper_monitor,
     move_through,
@@ -116,19 +117,17 @@ def upward_zigzag(ctx: Context) -> str:
 
 
 def drag(ctx: Context) -> str:
-    """The in-hand drag: close the fingers part-way on the berry (to
+    """The in-hand drag: close the fingers on the berry's peduncle (to
     ``separation.drag_opening``), drag it towards the free side and push back. Fingers that
-    stop short of that opening (an obstacle between them) still drag; the cut stage decides
-    whether they close."""
+    stop short of that opening (an obstacle between them) still drag, as soon as they have
+    stopped (:func:`~states.actions.closed_or_stalled`): the drag pulls the berry out from
+    between them, and the cut stage decides whether they close."""
     plan = _plan(ctx)
     opening = ctx.config.separation.drag_opening
     g = ctx.config.gripper
     ctx.devices.gripper.close(opening)
-    wait_for(
-        ctx,
-        lambda r: r.finger_opening <= opening + g.closed_tolerance,
-        g.close_time_s * (1.0 - opening) + 0.2,
-    )
+    wait_for(ctx, closed_or_stalled(ctx, opening + g.closed_tolerance),
+             g.close_time_s * (1.0 - opening) + 0.2)
     # the drag comes to rest before the push-back turns it round (paper Fig. 11(a-4, a-5))
     move_through(ctx, plan.stage("top"), gripper_monitor(ctx, lambda r: None), stops=(0,))
     return "dragged"  # the top stage succeeds with the cut (fingers closed, nothing caught)

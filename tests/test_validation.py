@@ -241,6 +241,7 @@ def test_validate_command_on_fixed_attempts(tmp_path, capsys, monkeypatch, holds
         # the simulator is checked with the controller it was calibrated with
         assert config.harvest.presence_check == "always"
         assert config.separation.swallow_rise == validation.FIELD_SWALLOW_RISE == 0.020
+        assert config.separation.drag_opening == validation.FIELD_DRAG_OPENING == 0.3
         return {p: fixed[(cultivar, p)] for p in policies}
 
     monkeypatch.setattr(harvest, "run_evaluation", fake)
@@ -261,11 +262,13 @@ def test_validate_command_on_fixed_attempts(tmp_path, capsys, monkeypatch, holds
         assert (tmp_path / cultivar / "comparison.png").read_bytes()[:4] == b"\x89PNG"
 
 
-def test_the_field_controller_changes_only_the_presence_check_and_the_cutting_height():
+def test_the_field_controller_changes_only_the_presence_check_and_the_fingers():
     base = Config()
     got = validation.field_controller(base)
-    assert got.harvest == dataclasses.replace(base.harvest, presence_check="always")
-    assert got.separation == dataclasses.replace(base.separation, swallow_rise=0.020)
+    assert got.harvest == dataclasses.replace(base.harvest, presence_check="always",
+                                              rise_on_the_way=False)
+    assert got.separation == dataclasses.replace(base.separation, swallow_rise=0.020,
+                                                 drag_opening=0.3)
     assert dataclasses.replace(got, harvest=base.harvest, separation=base.separation) == base
     assert base.harvest.presence_check == "when_visible"  # the defaults are not that
 

@@ -53,18 +53,21 @@ def field_controller(config: Config) -> Config:
     """``config`` with the controller settings the simulator was calibrated with (the
     controller of simulator version 4's calibration, the closest to the paper's field
     robot): the berry must be seen by the IR sensors wherever the controller checks it,
-    and the fingers close 20 mm above the target. ``--validate`` checks the simulator,
-    not the controller, so it runs this controller whatever the defaults are; a better
-    controller is measured by ``evaluate`` without ``--validate``."""
+    the fingers close 20 mm above the target, they are 30 % open during a drag, and the
+    travel to a target stops below its entry point and rises straight.
+    ``--validate`` checks the simulator, not the controller, so it runs this controller
+    whatever the defaults are; a better controller is measured by ``evaluate`` without
+    ``--validate``."""
     return replace(
         config,
-        harvest=replace(config.harvest, presence_check="always"),
-        separation=replace(config.separation, swallow_rise=FIELD_SWALLOW_RISE),
+        harvest=replace(config.harvest, presence_check="always", rise_on_the_way=False),
+        separation=replace(config.separation, swallow_rise=FIELD_SWALLOW_RISE,
+                           drag_opening=FIELD_DRAG_OPENING),
     )
 
 
-#: The swallow rise of :func:`field_controller` [m].
-FIELD_SWALLOW_RISE = 0.020
+#: The swallow rise [m] and the finger opening during a drag of :func:`field_controller`.
+FIELD_SWALLOW_RISE, FIELD_DRAG_OPENING = 0.020, 0.3
 
 #: Policies whose rows are predictions (not calibrated).
 PREDICTION_POLICIES: tuple[str, ...] = ("paper",)
