@@ -387,7 +387,13 @@ class HarvestConfig:
     align_tolerance: float = _field(
         0.003, "re-localised target within this of the last estimate: aligned", unit="m", gt=0
     )
-    align_max_iterations: int = _field(4, "re-localisations before giving up", ge=1, le=20)
+    align_max_iterations: int = _field(
+        6,
+        "re-localisations before giving up (a swinging berry settles with time: with the "
+        "travel that rises on the way each is quicker, so 6, was 4)",
+        ge=1,
+        le=20,
+    )
     match_radius: float = _field(
         0.030, "a re-detected berry this close to the estimate is the same berry", unit="m", gt=0
     )
