@@ -80,6 +80,13 @@ class PhysicsParams:
     stem_modulus: float = 200e6  # Pa
     petiole_stiffness: float = 0.02  # N m/rad, a leaf petiole at its base
     peduncle_damping: float = 3e-4  # N m s/rad per hinge
+    # m: the longest link of a peduncle's hinged chain (version 5; before, every peduncle
+    # was two links, whatever its length). Murano's 25-45 mm peduncles keep their two
+    # links of 12-23 mm; Malling Centenary's 80-150 mm ones get 4-6 links of 20-25 mm
+    # instead of two of 40-75 mm, which could not bend around a finger. A chain of n
+    # links with k = E I / l each is (n + 1)(2n + 1) / (2 n^2) times as compliant at its
+    # tip as the rod (audit finding 7): 1.9 with two links, 1.26-1.41 with 4-6.
+    peduncle_link_max: float = 0.025
     stem_damping: float = 0.02  # N m s/rad per hinge (leaves and the crown damp a truss)
     petiole_damping: float = 1e-3  # N m s/rad
     armature: float = 2e-7  # kg m^2, numerical regularisation of light segments

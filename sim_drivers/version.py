@@ -27,7 +27,7 @@ from sim_drivers import camera, gripper
 from sim_drivers.params import CULTIVARS, CultivarProfile, SimParams
 
 #: The simulator's version: bump it with any change that can move a simulated outcome.
-SIM_VERSION = 4
+SIM_VERSION = 5
 
 
 def parameters(

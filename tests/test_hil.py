@@ -367,7 +367,11 @@ def record_fields(records: list[AttemptRecord]) -> list[dict[str, Any]]:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seed", [0, 1])
+# malling seeds whose first attempt is not on a knife's edge (on simulator version 5 the
+# wire's float32 rounding tips seed 0's: a pick over the simulated drivers, the fingers
+# stopped over serial; on versions 4 and 5 several seeds' attempt times differ by about
+# 0.17 s, one wait more or less)
+@pytest.mark.parametrize("seed", [1, 4])
 def test_hil_harvest_ends_as_on_the_simulated_drivers(tmp_path: Path, seed: int) -> None:
     """One attempt: the same outcome, stage outcomes, target and cut berries over the
     serial drivers and emulated firmware as over the simulated drivers. (Over several

@@ -91,7 +91,9 @@ def test_a_push_moves_a_berry_and_it_swings_back() -> None:
         swing.append(w.berry_position(bid)[0] - rest[0])
     assert min(swing) < 0.0  # it swings back past its rest position
     w.advance(3.0)
-    assert np.linalg.norm(w.berry_position(bid) - rest) < 0.006
+    # back near rest: island sleeping freezes the plant once it creeps (4.9 mm off rest
+    # with two links per peduncle, 7.1 mm with version 5's 25 mm links)
+    assert np.linalg.norm(w.berry_position(bid) - rest) < 0.008
     assert w.contacts.hits[bid].peak_force > 0.0
 
 
@@ -159,3 +161,43 @@ def test_gripper_quaternions_are_quat_yaw_pitch() -> None:
     for k, mid in enumerate(w.finger_mocap):
         az = 0.7 + 2 * np.pi * k / len(w.finger_mocap)
         assert np.array_equal(w.data.mocap_quat[mid], quat_yaw_pitch(az, angles[k]))
+
+
+def test_peduncle_links_split_long_pieces_only() -> None:
+    from sim_drivers.physics.model import peduncle_links
+
+    node, bend, calyx = np.zeros(3), np.array([0.0, 0.0, -0.02]), np.array([0.0, 0.03, -0.06])
+    assert len(peduncle_links([node, bend, calyx], 0.05)) == 3  # 20 and 50 mm: whole
+    assert len(peduncle_links([node, bend, calyx], 0.025)) == 4  # 50 mm -> 2 x 25 mm
+    split = peduncle_links([node, bend, calyx], 0.024)
+    assert len(split) == 1 + 1 + 3  # 20 mm stays whole; 50 mm -> 3 links of 16.7 mm
+    assert np.allclose(split[0], node) and np.allclose(split[1], bend)
+    assert np.allclose(split[-1], calyx)
+    assert np.allclose(np.linalg.norm(np.diff(split[1:], axis=0), axis=1), 0.05 / 3)
+
+
+def test_murano_chains_are_unchanged_and_malling_peduncles_get_short_links() -> None:
+    """Simulator version 5 split only peduncles longer than two links of 25 mm: every
+    murano scene builds the very model it built before (so murano results are the same),
+    while Malling Centenary's 80-150 mm peduncles get 4-6 links of at most 25 mm."""
+    from sim_drivers.params import PhysicsParams, SimParams
+    from sim_drivers.physics.model import ModelBuilder
+
+    def xml(scene: Scene, link_max: float) -> str:
+        params = SimParams(physics=PhysicsParams(peduncle_link_max=link_max))
+        return ModelBuilder(scene, params).build_xml()
+
+    for seed in (1, 2, 3):
+        s = generate_scene(seed, "murano")
+        assert xml(s, 0.025) == xml(s, 1.0)
+    s = generate_scene(3, "malling_centenary")
+    builder = ModelBuilder(s, SimParams())
+    builder.build_xml()
+    for b in s.berries:
+        links = [tip for name, tip, *_ in builder.pending if name.startswith(f"ped{b.id}_")]
+        lengths = np.linalg.norm(np.array(links), axis=1)
+        total = np.linalg.norm(np.diff(np.array(b.peduncle), axis=0), axis=1).sum()
+        assert np.all(lengths <= 0.025 + 1e-9)
+        assert np.isclose(lengths.sum(), total)
+        if not b.is_flower:
+            assert 4 <= len(links) <= 6

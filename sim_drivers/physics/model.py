@@ -6,6 +6,7 @@ bodies a cut berry is handed over to, and the leaves; the collision bits; the ch
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -70,6 +71,19 @@ def berry_semi_axes(b: Berry) -> tuple[float, float]:
     if b.is_flower:
         return b.diameter * 0.3, b.diameter * 0.3
     return b.diameter / 2, b.length / 2
+
+
+def peduncle_links(points: list[np.ndarray], link_max: float) -> list[np.ndarray]:
+    """The joints of a peduncle's chain: the scene's ``points`` (node, bend, calyx), each
+    piece between two of them split into the fewest equal links of at most ``link_max``
+    [m] (a piece already short enough stays one link, so short peduncles keep their
+    two). A hinged chain bends only at its joints: a 75 mm link cannot wrap around a
+    finger, and it is softer than the rod it stands for (simulator version 5)."""
+    out = [points[0]]
+    for a, b in itertools.pairwise(points):
+        n = max(1, math.ceil(float(np.linalg.norm(b - a)) / link_max - 1e-9))
+        out.extend(a + (b - a) * (k / n) for k in range(1, n + 1))
+    return out
 
 
 class ModelBuilder:
@@ -199,7 +213,7 @@ class ModelBuilder:
 
     def _peduncle_xml(self, b: Berry, parent_tip: np.ndarray) -> str:
         p = self.params.physics
-        pts = [np.array(x) for x in b.peduncle]
+        pts = peduncle_links([np.array(x) for x in b.peduncle], p.peduncle_link_max)
         r = p.peduncle_diameter / 2
 
         def segment(i: int, rel: np.ndarray) -> str:
