@@ -120,15 +120,21 @@ def test_the_shipped_profile_loads():
     layer1 = path.with_name("fitted-layer1-murano.toml")
     # the fit's layer 1, the paper's layers 2-4
     assert load_config(layer1).roi.thresholds == (7, 100, 100, 300)
+    malling = path.with_name("fitted-thresholds-malling.toml")
+    assert load_config(malling).roi.thresholds == (6, 1, 1, 1)
+    assert "--cultivar malling_centenary --first-seed 30000 --frames 100" in malling.read_text()
 
 
 @pytest.mark.slow
-def test_the_shipped_profile_is_the_fit_of_its_seeds(tmp_path):
-    """Fitting murano seeds 30000-30099 again gives the shipped profile's values."""
+@pytest.mark.parametrize(("cultivar", "expected"), [("murano", (7, 1, 3, 3)),
+                                                    ("malling_centenary", (6, 1, 1, 1))])
+def test_the_shipped_profile_is_the_fit_of_its_seeds(tmp_path, cultivar, expected):
+    """Fitting seeds 30000-30099 again gives the shipped profiles' values (malling on
+    simulator version 5)."""
     from harvester.app.cli import main
     from harvester.config import load_config
 
     out = tmp_path / "again.toml"
-    assert main(["sim", "fit-thresholds", "--cultivar", "murano", "--first-seed", "30000",
+    assert main(["sim", "fit-thresholds", "--cultivar", cultivar, "--first-seed", "30000",
                  "--frames", "100", "--out", str(out)]) == 0
-    assert load_config(out).roi.thresholds == (7, 1, 3, 3)
+    assert load_config(out).roi.thresholds == expected
