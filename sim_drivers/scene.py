@@ -252,7 +252,8 @@ def _peduncle(
     rng: np.random.Generator, start: np.ndarray, length: float, spread: float
 ) -> list[np.ndarray]:
     """Two-segment peduncle: out from the node at ``spread`` from vertical, then bending
-    towards the vertical as the berry's weight pulls it."""
+    towards the vertical as the berry's weight pulls it (the physics model splits a long
+    segment into shorter links: :func:`sim_drivers.physics.model.peduncle_links`)."""
     az = rng.uniform(0.0, 2.0 * math.pi)
     d1 = np.array([math.sin(spread) * math.cos(az), math.sin(spread) * math.sin(az),
                    -math.cos(spread)])
