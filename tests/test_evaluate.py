@@ -115,6 +115,16 @@ def test_evaluate_on_a_few_scenes_matches_the_records(tmp_path, capsys) -> None:
     assert "http" not in page
     pictures = sorted(p.name for p in (tmp_path / "out" / "attempts").iterdir())
     assert all(f"attempts/{name}" in page for name in pictures)
+    # --no-page: the same results, no page and no pictures
+    rc = main(["evaluate", "--config", str(tmp_path / "c.toml"), "--cultivar",
+               "malling_centenary", "--scenes", "2", "--workers", "2", "--out",
+               str(tmp_path / "bare"), "--no-page"])
+    assert rc == 0
+    assert json.loads((tmp_path / "bare" / "results.json").read_text())["figures"] == \
+        saved["figures"]
+    assert (tmp_path / "bare" / "comparison.png").exists()
+    assert not (tmp_path / "bare" / "index.html").exists()
+    assert not (tmp_path / "bare" / "attempts").exists()
 
 
 @pytest.mark.slow
@@ -137,3 +147,16 @@ def test_a_neighbour_cut_with_the_target_is_graded_a_failure_in_simulation() -> 
     assert all(sum(a.damage_where.values()) == a.damaged for a in rows)
     assert all(a.success == (a.record is not None and a.record.outcome is Outcome.SUCCESS)
                for a in rows if a not in regraded)
+
+
+@pytest.mark.parametrize("args", [
+    ["evaluate", "--no-page"],
+    ["evaluate", "--no-page", "--validate", "--out", "x"],
+    ["evaluate", "--no-page", "--arms", "2", "--out", "x"],
+])
+def test_no_page_without_a_page_to_leave_out_is_one_line_and_exit_2(capsys, args) -> None:
+    assert main(args) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert lines == [lines[0]] and "--no-page goes with --out" in lines[0]
+    assert captured.out == ""

@@ -43,6 +43,8 @@ def _evaluate(args: argparse.Namespace, config: Config) -> int:
 
     if args.arms == 1 and (args.arm_spacing is not None or args.clearance is not None):
         raise UsageError("--arm-spacing and --clearance go with --arms 2")
+    if args.no_page and (not args.out or args.validate or args.arms != 1):
+        raise UsageError("--no-page goes with --out, without --validate or --arms")
     if args.validate:
         if args.arms != 1:
             raise UsageError("--validate compares one arm with the field: it takes no --arms")
@@ -66,6 +68,9 @@ def _evaluate(args: argparse.Namespace, config: Config) -> int:
         path = write_text(out / "results.json",
                           json.dumps(to_json(cultivar, seeds, config, attempts), indent=1))
         chart = draw_comparison(cultivar, figures, out / "comparison.png")
+        if args.no_page:
+            print(f"results: {path}, chart: {chart}", file=sys.stderr)
+            return 0
         from harvester.app.html_report import write_evaluation
 
         page = write_evaluation(out, cultivar, seeds, figures, attempts, workers)
@@ -223,6 +228,11 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
         "its larger pictures in DIR/attempts) there; with --validate: validation.md, "
         "validation.json and, for each cultivar, DIR/<cultivar>/results.json and "
         "comparison.png",
+    )
+    p.add_argument(
+        "--no-page", action="store_true",
+        help="with --out: write results.json and comparison.png only, not index.html and "
+        "its pictures (drawing every attempt takes about as long as the harvest)",
     )
     p.add_argument(
         "--validate", action="store_true",
