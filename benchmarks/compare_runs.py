@@ -5,10 +5,10 @@
 Prints, for one policy (default ``paper``): whole-process successes over attempts of each
 run with 95 % Wilson intervals; the paired difference in picks per scene (each scene's
 successes, B - A) with a 95 % bootstrap interval over the scenes (4000 resamples, seed 0)
-and how many scenes went up and down; each stage's rate (attempts with obstacles there
-that reached it) and the whole-process rate with the pooled two-proportion z test of B
-against A (two-sided p; significant at 5 % when p < 0.05); damage per attempt; mean time
-of a success.
+and how many scenes went up and down; the same for the damaged berries per scene; each
+stage's rate (attempts with obstacles there that reached it) and the whole-process rate
+with the pooled two-proportion z test of B against A (two-sided p; significant at 5 % when
+p < 0.05); damage per attempt; mean time of a success.
 """
 
 from __future__ import annotations
@@ -39,22 +39,32 @@ def _stage(rows: list[dict], stage: str) -> tuple[int, int]:
     return sum(a["stage_success"][stage] for a in reached), len(reached)
 
 
-def compare(a: list[dict], b: list[dict]) -> str:
-    lines = []
-    ka, na, kb, nb = sum(x["success"] for x in a), len(a), sum(x["success"] for x in b), len(b)
-    lines.append(f"A: {ka}/{na} ({interval_text(ka, na)})   B: {kb}/{nb} ({interval_text(kb, nb)})")
+def _paired(a: list[dict], b: list[dict], key: str) -> tuple[np.ndarray, float, float]:
+    """Each scene's sum of ``key`` over its attempts, B - A (the scenes of either run), and
+    the 95 % bootstrap interval of their mean (4000 resamples, seed 0)."""
     sa, sb = Counter(), Counter()
     for x in a:
-        sa[x["seed"]] += x["success"]
+        sa[x["seed"]] += x[key]
     for x in b:
-        sb[x["seed"]] += x["success"]
+        sb[x["seed"]] += x[key]
     seeds = sorted(set(sa) | set(sb))
     d = np.array([sb[s] - sa[s] for s in seeds], dtype=float)
     rng = np.random.default_rng(0)
     means = d[rng.integers(0, len(d), (4000, len(d)))].mean(axis=1)
     lo, hi = np.percentile(means, [2.5, 97.5])
+    return d, float(lo), float(hi)
+
+
+def compare(a: list[dict], b: list[dict]) -> str:
+    lines = []
+    ka, na, kb, nb = sum(x["success"] for x in a), len(a), sum(x["success"] for x in b), len(b)
+    lines.append(f"A: {ka}/{na} ({interval_text(ka, na)})   B: {kb}/{nb} ({interval_text(kb, nb)})")
+    d, lo, hi = _paired(a, b, "success")
     lines.append(f"paired: {d.mean():+.2f} picks per scene (95 % {lo:+.2f} to {hi:+.2f}); "
                  f"{int((d > 0).sum())} scenes up, {int((d < 0).sum())} down, of {len(d)}")
+    d, lo, hi = _paired(a, b, "damaged")
+    lines.append(f"paired: {d.mean():+.2f} damaged berries per scene (95 % {lo:+.2f} to "
+                 f"{hi:+.2f}); {int((d > 0).sum())} scenes up, {int((d < 0).sum())} down")
     lines.append("")
     lines.append("| figure | A | B | z | p (two-sided) |")
     lines.append("|---|---|---|---|---|")

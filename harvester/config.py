@@ -469,6 +469,24 @@ class HarvestConfig:
         "close again",
         unit="m", ge=0.0, le=0.1,
     )
+    release_before_descent: str = _field(
+        "when_obstacles",
+        "with a berry store: after the cut, wait at the cut until the berry is in the "
+        "store and open the fingers there (to release_opening) before going down, so "
+        "that a neighbour caught in the cup with the target is let go instead of pulled "
+        "down with the gripper: 'always', 'when_obstacles' (only where the target's RoI "
+        "had obstacles in its bottom or central layers, what the rising cup scoops up; "
+        "about 0.1 fewer damaged per attempt for 0.1-0.2 s per pick, docs/effectiveness.md "
+        "round 6), or 'never' (straight down at once, the fingers opening on the way once "
+        "the tool is below the target's entry point)",
+        choices=("never", "when_obstacles", "always"),
+    )
+    release_opening: float = _field(
+        0.25,
+        "release_before_descent: how far [opening fraction] the fingers open at the cut "
+        "before the gripper goes down (they go on opening on the way)",
+        ge=0.05, le=1.0,
+    )
     max_attempts: int = _field(50, "attempts per plant section at most", ge=1)
     sensor_timeout_s: float = _field(
         1.5, "longest wait for fingers or cutter to report done", unit="s", gt=0

@@ -119,12 +119,32 @@ def leave_canopy(ctx: Context, before: int) -> None:
         move_through(ctx, np.array([[here[0], here[1], low]]), open_below(ctx, entry, before))
 
 
+def release_first(ctx: Context) -> bool:
+    """Whether to open the fingers at the cut before going down
+    (``harvest.release_before_descent``)."""
+    mode = ctx.config.harvest.release_before_descent
+    if mode != "when_obstacles":
+        return mode == "always"
+    attempt = ctx.attempt
+    if attempt is None:
+        return True
+    seen = stage_obstacles(attempt.target.occupancy)
+    return seen["bottom"] > 0 or seen["central"] > 0
+
+
 def store_berry(ctx: Context, before: int) -> bool:
     """Move the cut berry into the gripper's store (holding ``before`` berries) on the way
     down out of the canopy; whether it went in (the store counts one more, the cup is
     empty). The fingers are open afterwards when it did."""
     gripper = ctx.devices.gripper
     gripper.store()
+    h = ctx.config.harvest
+    if release_first(ctx):
+        reading = wait_for(ctx, lambda r: r.stored > before, h.sensor_timeout_s)
+        if reading.stored > before:
+            gripper.open()
+            wait_for(ctx, lambda r: r.finger_opening >= h.release_opening,
+                     ctx.config.gripper.open_time_s * h.release_opening + 0.2)
     leave_canopy(ctx, before)
     reading = wait_for(ctx, lambda r: r.stored > before and not r.berry_present,
                        ctx.config.harvest.sensor_timeout_s)

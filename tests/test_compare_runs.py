@@ -31,5 +31,7 @@ def test_compare_two_runs(tmp_path, capsys):
     # scene 1: 1 -> 2, scene 2: 0 -> 0
     assert "paired: +0.50 picks per scene" in out and "1 scenes up, 0 down, of 2" in out
     assert "| bottom (attempts with obstacles there) | 0.0 % (0/2) | 50.0 % (1/2) |" in out
+    # scene 2: 1 damaged -> 0
+    assert "paired: -0.50 damaged berries per scene" in out and "0 scenes up, 1 down" in out
     assert "damage per attempt: A 0.33, B 0.00" in out
     assert "mean time of a success: A 5.0 s, B 6.0 s" in out

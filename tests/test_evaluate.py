@@ -160,3 +160,28 @@ def test_no_page_without_a_page_to_leave_out_is_one_line_and_exit_2(capsys, args
     lines = captured.err.strip().splitlines()
     assert lines == [lines[0]] and "--no-page goes with --out" in lines[0]
     assert captured.out == ""
+
+
+@pytest.mark.slow
+def test_a_neighbour_caught_in_the_cup_is_let_go_at_the_cut_not_pulled_down() -> None:
+    """Murano seed 7 (simulator version 5), layer 1's fitted threshold: going straight down
+    after the cut pulls neighbours caught in the closed cup with the target down with it
+    (damaged in the retreat); opening the fingers at the cut first, once the berry is in
+    the store (``harvest.release_before_descent``), lets them go."""
+    import dataclasses
+
+    base = Config()
+    config = dataclasses.replace(
+        base, roi=dataclasses.replace(base.roi, thresholds=(7, 100, 100, 300)))
+
+    def run(mode: str) -> list:
+        c = dataclasses.replace(config, harvest=dataclasses.replace(
+            config.harvest, release_before_descent=mode))
+        return run_evaluation("murano", [7], ["paper"], c)["paper"]
+
+    straight = run("never")
+    released = run("when_obstacles")
+    assert sum(a.damage_where.get("retreat: moving", 0) for a in straight) == 4
+    assert sum(a.damage_where.get("retreat: moving", 0) for a in released) == 0
+    assert sum(a.success for a in released) == sum(a.success for a in straight) == 6
+    assert sum(a.damaged for a in released) < sum(a.damaged for a in straight)

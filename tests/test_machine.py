@@ -231,3 +231,70 @@ def test_a_chooser_that_says_wait_looks_again_through_the_machine(tmp_path):
     assert m.run() == "done"
     assert "interrupted" in m.ctx.history and len(asked) == 2
     assert m.ctx.results == []
+
+
+def _open_heights(r, m):
+    """The tool height at each ``gripper.open()`` and the store count then."""
+    opened = []
+    real_open = r.gripper.open
+
+    def spy_open():
+        opened.append((float(r.arm.tool()[2]), r.gripper.stored))
+        real_open()
+
+    r.gripper.open = spy_open
+    return opened
+
+
+def _with_release(mode):
+    return dataclasses.replace(
+        CONFIG, harvest=dataclasses.replace(CONFIG.harvest, release_before_descent=mode))
+
+
+def test_release_before_descent_opens_at_the_cut_once_the_berry_is_stored(tmp_path):
+    r, _, m = make(tmp_path, [berry(0.0, 0.40, 0.30)], config=_with_release("always"))
+    opened = _open_heights(r, m)
+    assert m.run() == "done"
+    (res,) = m.ctx.results
+    assert res.success
+    # the first open with the berry in the store is up at the cut, above the berry's
+    # bottom: the way down starts only after it
+    z = next(z for z, n in opened if n == 1)
+    assert z > 0.30 - 0.015
+
+
+def test_without_release_the_fingers_open_below_the_entry_point(tmp_path):
+    r, _, m = make(tmp_path, [berry(0.0, 0.40, 0.30)], config=_with_release("never"))
+    opened = _open_heights(r, m)
+    assert m.run() == "done"
+    (res,) = m.ctx.results
+    assert res.success
+    after_cut = [z for z, n in opened if n == 1]
+    assert after_cut and max(after_cut) < 0.30 - 0.015
+
+
+def test_release_when_obstacles_follows_the_targets_rois_lower_layers(tmp_path):
+    from states.retreat import release_first
+
+    _, _, m = make(tmp_path, [berry(0.0, 0.40, 0.30)], config=_with_release("when_obstacles"))
+    ctx = m.ctx
+    assert release_first(ctx)  # no attempt: release, to be safe
+
+    class Target:
+        occupancy = np.zeros((4, 3, 3), dtype=bool)
+
+    class Attempt:
+        target = Target()
+
+    ctx.attempt = Attempt()
+    assert not release_first(ctx)
+    Target.occupancy[0, 1, 1] = True  # layer 1 (the top stage): nothing to scoop up
+    assert not release_first(ctx)
+    Target.occupancy[2, 1, 1] = True  # the target's own column in a central layer
+    assert not release_first(ctx)
+    Target.occupancy[2, 0, 1] = True  # a central obstacle
+    assert release_first(ctx)
+    Target.occupancy[2, 0, 1] = False
+    Target.occupancy[3, 1, 1] = True  # below the target (layer 4)
+    assert release_first(ctx)
+    ctx.attempt = None

@@ -266,11 +266,13 @@ def test_the_field_controller_changes_only_the_presence_check_and_the_fingers():
     base = Config()
     got = validation.field_controller(base)
     assert got.harvest == dataclasses.replace(base.harvest, presence_check="always",
-                                              rise_on_the_way=False)
+                                              rise_on_the_way=False,
+                                              release_before_descent="never")
     assert got.separation == dataclasses.replace(base.separation, swallow_rise=0.020,
                                                  drag_opening=0.3)
     assert dataclasses.replace(got, harvest=base.harvest, separation=base.separation) == base
     assert base.harvest.presence_check == "when_visible"  # the defaults are not that
+    assert base.harvest.release_before_descent == "when_obstacles"
 
 
 @pytest.mark.slow

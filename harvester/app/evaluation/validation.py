@@ -53,14 +53,16 @@ def field_controller(config: Config) -> Config:
     """``config`` with the controller settings the simulator was calibrated with (the
     controller of simulator version 4's calibration, the closest to the paper's field
     robot): the berry must be seen by the IR sensors wherever the controller checks it,
-    the fingers close 20 mm above the target, they are 30 % open during a drag, and the
-    travel to a target stops below its entry point and rises straight.
+    the fingers close 20 mm above the target, they are 30 % open during a drag, the
+    travel to a target stops below its entry point and rises straight, and the arm goes
+    straight down after the cut (no release of the fingers there first).
     ``--validate`` checks the simulator, not the controller, so it runs this controller
     whatever the defaults are; a better controller is measured by ``evaluate`` without
     ``--validate``."""
     return replace(
         config,
-        harvest=replace(config.harvest, presence_check="always", rise_on_the_way=False),
+        harvest=replace(config.harvest, presence_check="always", rise_on_the_way=False,
+                        release_before_descent="never"),
         separation=replace(config.separation, swallow_rise=FIELD_SWALLOW_RISE,
                            drag_opening=FIELD_DRAG_OPENING),
     )
