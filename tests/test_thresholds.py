@@ -122,6 +122,7 @@ def test_the_shipped_profile_loads():
     assert load_config(layer1).roi.thresholds == (7, 100, 100, 300)
     malling = path.with_name("fitted-thresholds-malling.toml")
     assert load_config(malling).roi.thresholds == (6, 1, 1, 1)
+    assert load_config(malling).harvest.release_before_descent == "never"
     assert "--cultivar malling_centenary --first-seed 30000 --frames 100" in malling.read_text()
 
 
