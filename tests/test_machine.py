@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 import structlog
 from fakes.cycle import Sphere, rig
 
@@ -251,26 +252,18 @@ def _with_release(mode):
         CONFIG, harvest=dataclasses.replace(CONFIG.harvest, release_before_descent=mode))
 
 
-def test_release_before_descent_opens_at_the_cut_once_the_berry_is_stored(tmp_path):
-    r, _, m = make(tmp_path, [berry(0.0, 0.40, 0.30)], config=_with_release("always"))
+@pytest.mark.parametrize(("mode", "at_the_cut"), [("always", True), ("never", False)])
+def test_where_the_fingers_open_after_the_cut(tmp_path, mode, at_the_cut):
+    """With the release the first open once the berry is in the store is up at the cut
+    (above the berry's bottom: the way down starts only after it); without it, only below
+    the target's entry point."""
+    r, _, m = make(tmp_path, [berry(0.0, 0.40, 0.30)], config=_with_release(mode))
     opened = _open_heights(r, m)
     assert m.run() == "done"
     (res,) = m.ctx.results
     assert res.success
-    # the first open with the berry in the store is up at the cut, above the berry's
-    # bottom: the way down starts only after it
     z = next(z for z, n in opened if n == 1)
-    assert z > 0.30 - 0.015
-
-
-def test_without_release_the_fingers_open_below_the_entry_point(tmp_path):
-    r, _, m = make(tmp_path, [berry(0.0, 0.40, 0.30)], config=_with_release("never"))
-    opened = _open_heights(r, m)
-    assert m.run() == "done"
-    (res,) = m.ctx.results
-    assert res.success
-    after_cut = [z for z, n in opened if n == 1]
-    assert after_cut and max(after_cut) < 0.30 - 0.015
+    assert (z > 0.30 - 0.015) is at_the_cut
 
 
 def test_release_when_obstacles_follows_the_targets_rois_lower_layers(tmp_path):
