@@ -3,7 +3,11 @@
 With a berry store in the gripper (``gripper.store_capacity`` > 0, as on Xiong's gripper)
 the cut berry drops from the closed cup into the store while the arm goes straight down
 out of the canopy to the travel height; the fingers open on the way once the berry is in
-the store and the tool is below the target's entry point, ready for the next target. The
+the store and the tool is below the target's entry point, ready for the next target.
+Where a neighbour may be caught in the cup with the target
+(``harvest.release_before_descent``, :func:`release_first`), the arm first waits at the
+cut for the store and opens the fingers there, so that the neighbour is let go instead of
+pulled down. The
 arm goes to the punnet only when the store is full (and at the end of the section:
 ``unload``). A berry the store does not take (a full or missing store, a second body in
 the cup) goes to the punnet in the cup as without a store: across from the travel
@@ -134,8 +138,9 @@ def release_first(ctx: Context) -> bool:
 
 def store_berry(ctx: Context, before: int) -> bool:
     """Move the cut berry into the gripper's store (holding ``before`` berries) on the way
-    down out of the canopy; whether it went in (the store counts one more, the cup is
-    empty). The fingers are open afterwards when it did."""
+    down out of the canopy (or, :func:`release_first`, at the cut, opening the fingers to
+    ``harvest.release_opening`` there before going down); whether it went in (the store
+    counts one more, the cup is empty). The fingers are open afterwards when it did."""
     gripper = ctx.devices.gripper
     gripper.store()
     h = ctx.config.harvest
@@ -147,7 +152,7 @@ def store_berry(ctx: Context, before: int) -> bool:
                      ctx.config.gripper.open_time_s * h.release_opening + 0.2)
     leave_canopy(ctx, before)
     reading = wait_for(ctx, lambda r: r.stored > before and not r.berry_present,
-                       ctx.config.harvest.sensor_timeout_s)
+                       h.sensor_timeout_s)
     if reading.stored > before and not reading.berry_present:
         gripper.open()  # (again, harmless, when it opened on the way)
         return True
